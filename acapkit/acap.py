@@ -1,0 +1,579 @@
+"""ACAP features: as-consistent-as-possible deformation encoding (Gao et al.).
+
+Per vertex of a reference mesh, 9 numbers describe how its one-ring deforms:
+``[K01, K02, K12, S00, S01, S02, S11, S12, S22]``, where ``K = log R`` is the skew
+matrix of the rotation and ``S`` the symmetric stretch of the polar decomposition
+``T = R S`` of the vertex's deformation gradient ``T``. The identity is
+``[0, 0, 0, 1, 0, 0, 1, 0, 1]``.
+
+- :func:`encode` follows the authors' algorithm: one-ring weighted least squares
+  ``min sum_j w_ij |T e_ij - e'_ij|^2`` with ``w_ij = sqrt(sexp(c_ij))``, an extra row
+  for the vertex normal (unit face normals averaged), an SVD polar
+  decomposition with a reflection fix, and a rotation log made consistent across
+  neighbours (:func:`consistent_log`).
+- :func:`decode` rebuilds positions from features: Rodrigues, ``T = R S``, and one
+  cotangent-Laplacian solve whose factorisation depends only on the reference mesh and
+  is cached (:class:`ACAPReference`).
+"""
+
+import functools
+import hashlib
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import breadth_first_order, dijkstra
+
+from acapkit import rotations, topology
+from acapkit.errors import InputError
+
+N_CHANNELS = 9
+IDENTITY_FEATURE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0])
+#: Scale of the extra normal row, times the mean one-ring edge length (authors' value).
+NORMAL_ROW_SCALE = 0.3
+TWO_PI = 2.0 * np.pi
+
+
+def sexp(x):
+    """The authors' soft exponential of cotangent weights, elementwise.
+
+    ``e^x`` for ``x <= 0``, ``1 + x`` otherwise; NaN or values above 1e5 (degenerate
+    triangles) become 1.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = np.where(x <= 0, np.exp(np.minimum(x, 0.0)), 1.0 + x)
+    return np.where(np.isnan(x) | (x > 1e5), 1.0, out)
+
+
+class ACAPReference:
+    """Everything about a reference mesh that encode and decode reuse.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+
+    Raises
+    ------
+    InputError
+      Degenerate (zero-area) triangles or a disconnected mesh (decode needs one piece).
+    """
+
+    def __init__(self, vertices, faces, source="reference"):
+        self.vertices, self.faces = topology.check_mesh(vertices, faces, source)
+        n = len(self.vertices)
+        areas = topology.face_areas(self.vertices, self.faces)
+        degenerate = areas <= 1e-14 * max(np.ptp(self.vertices, axis=0).max(), 1e-300) ** 2
+        if degenerate.any():
+            raise InputError(source, f"{int(degenerate.sum())} degenerate (zero-area) triangles")
+        used = np.zeros(n, dtype=bool)
+        used[self.faces.ravel()] = True
+        if not used.all():
+            raise InputError(source, f"{int((~used).sum())} vertices belong to no triangle")
+        self.edges, self.cot = topology.cotangent_weights(self.vertices, self.faces)
+        # Directed edges: every undirected edge once from each end (i -> j).
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        self.src = np.concatenate([i, j])
+        self.dst = np.concatenate([j, i])
+        n_dir = len(self.src)
+        # gather[v, e] = 1 when directed edge e starts at v: sums over one-rings.
+        self.gather = sp.csr_matrix((np.ones(n_dir), (self.src, np.arange(n_dir))), shape=(n, n_dir))
+        self.degree = np.asarray(self.gather.sum(axis=1)).ravel()
+        self.face_incidence = topology.vertex_face_incidence(self.faces, n)
+        m = len(self.edges)
+        self.edge_incidence = sp.csr_matrix(
+            (np.ones(2 * m), (np.concatenate([i, j]), np.tile(np.arange(m), 2))), shape=(n, m)
+        )
+        # w_ij weighs the squared residual of edge ij (the reference scales its rows by sqrt w)
+        weight = np.sqrt(sexp(np.concatenate([self.cot, self.cot])))
+        e = self.vertices[self.src] - self.vertices[self.dst]
+        self.normal_rows = self._normal_rows(self.vertices)
+        moment = (self.gather @ np.einsum("e,ei,ej->eij", weight, e, e).reshape(n_dir, 9)).reshape(n, 3, 3)
+        moment += np.einsum("ni,nj->nij", self.normal_rows, self.normal_rows)
+        self.moment_inv = np.linalg.inv(moment)
+        self._encode_operator = _one_ring_operator(self.src, self.dst, weight[:, None] * e, n).T.tocsr()
+
+    def _normal_rows(self, vertices):
+        """Vertex normals scaled by 0.3 x the mean one-ring edge length, ``(n, 3)``."""
+        v = vertices[self.faces]
+        fn = topology.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        fn /= np.maximum(np.sqrt(np.einsum("ij,ij->i", fn, fn)), 1e-300)[:, None]
+        normals = self.face_incidence @ fn  # unit face normals summed (OpenMesh's rule)
+        normals /= np.maximum(np.sqrt(np.einsum("ij,ij->i", normals, normals)), 1e-300)[:, None]
+        e = vertices[self.edges[:, 0]] - vertices[self.edges[:, 1]]
+        mean_length = (self.edge_incidence @ np.sqrt(np.einsum("ij,ij->i", e, e))) / self.degree
+        return normals * (NORMAL_ROW_SCALE * mean_length)[:, None]
+
+    # -- encode -------------------------------------------------------------------------
+    def deformation_gradients(self, deformed):
+        """Least-squares deformation gradient of every one-ring, ``(n, 3, 3)``.
+
+        ``T_i = (sum_j w_ij e'_ij e_ij^T + n'_i n_i^T) (sum_j w_ij e_ij e_ij^T + n_i n_i^T)^-1``;
+        the first sum is linear in the deformed positions, a precomputed sparse map.
+        """
+        n = len(self.vertices)
+        cross = (self._encode_operator @ deformed.reshape(-1)).reshape(n, 3, 3)
+        cross += np.einsum("ni,nj->nij", self._normal_rows(deformed), self.normal_rows)
+        return cross @ self.moment_inv
+
+    # -- decode -------------------------------------------------------------------------
+    @functools.cached_property
+    def laplacian(self):
+        """Cotangent Laplacian ``(n, n)`` CSR of the reference mesh."""
+        return topology.laplacian(self.edges, self.cot, len(self.vertices))
+
+    @functools.cached_property
+    def _rhs_operator(self):
+        """Sparse ``(3n, 9n)`` map of stacked gradients ``T`` to the right-hand sides ``b``."""
+        e = self.vertices[self.src] - self.vertices[self.dst]
+        half_cot = 0.5 * np.concatenate([self.cot, self.cot])
+        return _one_ring_operator(self.src, self.dst, half_cot[:, None] * e, len(self.vertices))
+
+    @functools.cached_property
+    def solver(self):
+        """Sparse LU of the Laplacian with vertex 0 pinned (translation fixed), built once."""
+        n_components, _ = sp.csgraph.connected_components(self.laplacian != 0, directed=False)
+        if n_components != 1:
+            raise InputError("reference", f"mesh has {n_components} pieces; decode needs one")
+        reduced = self.laplacian[1:, 1:].tocsc()
+        # symmetric minimum-degree ordering: 4x less fill than the default COLAMD here
+        return spla.splu(
+            reduced, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+        )
+
+    def factor_nbytes(self):
+        """Memory of the cached factorisation (L and U factors), in bytes."""
+        lu = self.solver
+        return sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in (lu.L, lu.U))
+
+    def rhs(self, T):
+        """Right-hand sides ``b_i = sum_j (c_ij/2)(T_i + T_j)(p_i - p_j)``.
+
+        Parameters
+        ----------
+        T : (k, n, 3, 3) float
+
+        Returns
+        -------
+        b : (n, 3 k) float   column ``3 s + c`` is coordinate c of part s
+        """
+        k, n = T.shape[:2]
+        b = self._rhs_operator @ T.reshape(k, 9 * n).T  # (3n, k)
+        return b.reshape(n, 3, k).transpose(0, 2, 1).reshape(n, 3 * k)
+
+    def solve(self, b):
+        """Solve ``L p = b`` with vertex 0 at the origin: ``(n, c) -> (n, c)``."""
+        p = np.zeros_like(b)
+        p[1:] = self.solver.solve(np.ascontiguousarray(b[1:]))
+        return p
+
+
+def _one_ring_operator(src, dst, d, n):
+    """Sparse ``(3n, 9n)`` map ``X -> y`` with ``y_i = sum_{i->j} (X_i + X_j) d_ij``.
+
+    ``X`` stacks per-vertex 3x3 matrices (row-major, 9 numbers per vertex) and
+    ``d : (e, 3)`` holds a vector per directed edge, antisymmetric (``d_ji = -d_ij``).
+    This is the decode right-hand side for ``d = c_ij/2 e_ij``; for ``d = w_ij e_ij`` its
+    transpose maps positions ``x`` to the cross moments ``sum_j (x_i - x_j) d_ij^T``.
+    """
+    x = np.arange(3)[None, :, None]  # component of y
+    y = np.arange(3)[None, None, :]  # contracted component
+    rows = np.broadcast_to(3 * src[:, None, None] + x, (len(src), 3, 3)).ravel()
+    cols_i = (9 * src[:, None, None] + 3 * x + y).ravel()
+    cols_j = (9 * dst[:, None, None] + 3 * x + y).ravel()
+    vals = np.broadcast_to(d[:, None, :], (len(src), 3, 3)).ravel()
+    return sp.csr_matrix(
+        (np.concatenate([vals, vals]), (np.concatenate([rows, rows]), np.concatenate([cols_i, cols_j]))),
+        shape=(3 * n, 9 * n),
+    )
+
+
+_REFERENCES = {}
+
+
+def reference_for(vertices, faces):
+    """The :class:`ACAPReference` of a mesh, cached (the template's is built once).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+    """
+    from acapkit.template import get_template
+
+    template = get_template()
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    if v.shape == template.vertices.shape and f.shape == template.faces.shape:
+        if np.array_equal(f, template.faces) and np.array_equal(v, template.vertices):
+            return template.acap
+    key = hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()
+    if key not in _REFERENCES:
+        if len(_REFERENCES) >= 8:
+            _REFERENCES.clear()
+        _REFERENCES[key] = ACAPReference(v, f)
+    return _REFERENCES[key]
+
+
+# -- rotation log consistency ---------------------------------------------------------------
+def _lattice_choice(axis, theta, target):
+    """Per vertex, the log ``axis (theta + 2 pi k)`` closest to ``target``, ``(n, 3)``."""
+    t = np.einsum("ni,ni->n", axis, target)
+    k = np.round((t - theta) / TWO_PI)
+    return axis * (theta + TWO_PI * k)[:, None]
+
+
+def greedy_log(axis, theta, edges, root=None):
+    """Rotation logs chosen by greedy propagation from a root (the authors' scheme).
+
+    Breadth-first from ``root`` (default: the smallest rotation), each vertex takes the
+    log of its rotation closest to its BFS parent's log. Vertices unreachable from the
+    root start their own propagation at their smallest rotation.
+
+    Parameters
+    ----------
+    axis : (n, 3) float    unit rotation axes
+    theta : (n,) float     principal angles in [0, pi]
+    edges : (e, 2) int
+    root : int, optional
+
+    Returns
+    -------
+    omega : (n, 3) float   rotation vectors; ``exp(skew(omega[i]))`` is unchanged
+    """
+    graph = _LogGraph.of(edges, len(theta))
+    # omega_v = axis_v t_v with t_v in theta_v + 2 pi Z; the parent's log projected on
+    # axis_v is (axis_v . axis_p) t_p, so only the scalars t need propagating. Arrays are
+    # put in BFS order, which makes every depth level a contiguous slice.
+    t = np.asarray(theta, dtype=np.float64).copy()
+    done = np.zeros(len(theta), dtype=bool)
+    starts = np.argsort(theta, kind="stable")
+    if root is not None:
+        starts = np.concatenate([[int(root)], starts])
+    for start in starts:
+        if done[start]:
+            continue
+        order, parent_pos, bounds = graph.bfs(int(start))
+        cos = np.einsum("ni,ni->n", axis[order], axis[order[parent_pos]])
+        th = t[order]
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            target = cos[lo:hi] * th[parent_pos[lo:hi]]
+            th[lo:hi] += TWO_PI * np.round((target - th[lo:hi]) / TWO_PI)
+        t[order] = th
+        done[order] = True
+    return axis * t[:, None]
+
+
+def consistent_log(axis, theta, edges, max_sweeps=200):
+    """Rotation logs as consistent as possible across the mesh.
+
+    Two starts, the greedy propagation from the smallest rotation (:func:`greedy_log`)
+    and the principal logs, are each refined by exact coordinate descent on the
+    roughness ``sum_edges |omega_i - omega_j|^2`` over every vertex's choices
+    ``axis_i (theta_i + 2 pi k)`` (:func:`refine_log`); the smoother result wins. Each
+    step can only lower the roughness, so the result is never rougher than either
+    start: greedy propagation breaks where rotation axes swing (angles near
+    ``2 pi k``), and there the principal logs are sometimes the better start.
+
+    Parameters and returns as :func:`greedy_log`.
+    """
+    best, best_roughness = None, np.inf
+    for start in (greedy_log(axis, theta, edges), axis * theta[:, None]):
+        omega = refine_log(axis, theta, edges, start, max_sweeps)
+        r = roughness(omega, edges)
+        if r < best_roughness - 1e-9:
+            best, best_roughness = omega, r
+    return best
+
+
+def refine_log(axis, theta, edges, omega, max_sweeps=200):
+    """Coordinate descent of the log roughness from ``omega`` (see :func:`consistent_log`).
+
+    One colour class of a proper graph colouring is updated at a time (its vertices
+    share no edge, so each update is exact), until no choice changes.
+    """
+    omega = np.array(omega, dtype=np.float64)
+    graph = _LogGraph.of(edges, len(theta))
+    for _ in range(max_sweeps):
+        changed = 0
+        for cls, rows, degree in graph.colour_classes:
+            target = (rows @ omega) / degree[:, None]
+            new = _lattice_choice(axis[cls], theta[cls], target)
+            moved = np.abs(new - omega[cls]).max(axis=1) > 1e-9
+            changed += int(moved.sum())
+            omega[cls[moved]] = new[moved]
+        if changed == 0:
+            break
+    return omega
+
+
+def roughness(omega, edges):
+    """``sum over edges |omega_i - omega_j|^2`` of a rotation-log field."""
+    d = omega[edges[:, 0]] - omega[edges[:, 1]]
+    return float(np.einsum("ij,ij->", d, d))
+
+
+class _LogGraph:
+    """Graph structures that log consistency reuses for every part on one mesh."""
+
+    _cache = {}
+
+    @classmethod
+    def of(cls, edges, n):
+        edges = np.ascontiguousarray(edges, dtype=np.int64)
+        key = (hashlib.sha1(edges.tobytes()).hexdigest(), n)
+        if key not in cls._cache:
+            if len(cls._cache) > 8:
+                cls._cache.clear()
+            cls._cache[key] = cls(edges, n)
+        return cls._cache[key]
+
+    def __init__(self, edges, n):
+        self.adjacency = topology.adjacency(edges, n)
+        self._levels = {}
+
+    def bfs(self, root):
+        """Breadth-first order from ``root`` (its component only).
+
+        Returns
+        -------
+        order : (k,) int         vertices by depth, ``order[0] == root``
+        parent_pos : (k,) int    position in ``order`` of each vertex's BFS parent
+        bounds : (d + 1,) int    ``order[bounds[i]:bounds[i+1]]`` is depth ``i + 1``
+        """
+        if root not in self._levels:
+            order, pred = breadth_first_order(self.adjacency, root, directed=False)
+            depth = dijkstra(self.adjacency, indices=root, unweighted=True)[order].astype(np.int64)
+            position = np.empty(self.adjacency.shape[0], dtype=np.int64)
+            position[order] = np.arange(len(order))
+            parent_pos = np.where(pred[order] >= 0, position[np.maximum(pred[order], 0)], 0)
+            # BFS order is sorted by depth: cut where the depth steps up
+            bounds = np.concatenate([np.flatnonzero(np.diff(depth)) + 1, [len(order)]])
+            if len(self._levels) > 64:
+                self._levels.clear()
+            self._levels[root] = (order, parent_pos, bounds)
+        return self._levels[root]
+
+    @functools.cached_property
+    def colour_classes(self):
+        """Greedy proper colouring: per colour (vertices, their adjacency rows, degrees)."""
+        g = self.adjacency
+        n = g.shape[0]
+        colour = -np.ones(n, dtype=np.int64)
+        for v in range(n):  # once per mesh; a few ms for the template
+            nb = colour[g.indices[g.indptr[v] : g.indptr[v + 1]]]
+            taken = set(nb[nb >= 0].tolist())
+            c = 0
+            while c in taken:
+                c += 1
+            colour[v] = c
+        classes = []
+        for c in range(colour.max() + 1):
+            cls = np.flatnonzero(colour == c)
+            rows = g[cls]
+            classes.append((cls, rows, np.maximum(np.asarray(rows.sum(axis=1)).ravel(), 1.0)))
+        return classes
+
+
+# -- features <-> matrices ------------------------------------------------------------------
+def pack_features(omega, S):
+    """``(n, 3)`` rotation vectors and ``(n, 3, 3)`` stretches -> ``(n, 9)`` features."""
+    return np.concatenate(
+        [
+            np.stack([-omega[..., 2], omega[..., 1], -omega[..., 0]], axis=-1),
+            S[..., [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]],
+        ],
+        axis=-1,
+    )
+
+
+def unpack_features(features):
+    """``(..., 9)`` features -> rotation vectors ``(..., 3)`` and stretches ``(..., 3, 3)``."""
+    f = np.asarray(features, dtype=np.float64)
+    omega = np.stack([-f[..., 2], f[..., 1], -f[..., 0]], axis=-1)
+    s00, s01, s02, s11, s12, s22 = (f[..., k] for k in range(3, 9))
+    S = np.stack(
+        [np.stack([s00, s01, s02], -1), np.stack([s01, s11, s12], -1), np.stack([s02, s12, s22], -1)],
+        axis=-2,
+    )
+    return omega, S
+
+
+def deformation_from_features(features):
+    """Deformation gradients ``T = exp(K) S`` of features, ``(..., 9) -> (..., 3, 3)``.
+
+    Rodrigues and the product written out per entry: on whole arrays this is several
+    times faster than batched 3x3 matrix products.
+    """
+    f = np.asarray(features, dtype=np.float64)
+    # channels first and contiguous: elementwise work on strided views is several x slower
+    k01, k02, k12, s00, s01, s02, s11, s12, s22 = np.ascontiguousarray(np.moveaxis(f, -1, 0))
+    wx, wy, wz = -k12, k02, -k01
+    t2 = wx * wx + wy * wy + wz * wz
+    t = np.sqrt(t2)
+    small = t < 1e-4
+    ts = np.where(small, 1.0, t)
+    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
+    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / (ts * ts))
+    c = np.cos(t)
+    # R = c I + a skew(w) + b w w^T
+    r00, r11, r22 = c + b * wx * wx, c + b * wy * wy, c + b * wz * wz
+    bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
+    r01, r10 = bxy - a * wz, bxy + a * wz
+    r02, r20 = bxz + a * wy, bxz - a * wy
+    r12, r21 = byz - a * wx, byz + a * wx
+    T = np.empty((9,) + f.shape[:-1])
+    for row, (ra, rb, rc) in enumerate(((r00, r01, r02), (r10, r11, r12), (r20, r21, r22))):
+        T[3 * row] = ra * s00 + rb * s01 + rc * s02
+        T[3 * row + 1] = ra * s01 + rb * s11 + rc * s12
+        T[3 * row + 2] = ra * s02 + rb * s12 + rc * s22
+    return np.moveaxis(T, 0, -1).reshape(f.shape[:-1] + (3, 3))
+
+
+def polar(T, tol=1e-13, max_iter=30):
+    """Polar decomposition ``T = R S``, ``(n, 3, 3) -> R, S`` (``S`` symmetric).
+
+    Scaled Newton iteration ``X <- (g X + X^-T / g) / 2`` (Higham) for the matrices with
+    ``det T > 0``, vectorised over the 9 entries as separate arrays (numpy's batched
+    3x3 kernels are slower); the SVD for the rest. Where ``U V^T`` of the SVD is a
+    reflection, the direction of the smallest singular value is flipped, so ``R`` is a
+    rotation and ``S`` takes the negative eigenvalue (the reference algorithm's rule).
+    """
+    T = np.asarray(T, dtype=np.float64)
+    n = len(T)
+    X = T.reshape(n, 9).T.copy()  # (9, n): entry 3r + c of every matrix
+    det = _det(X)
+    frob2 = np.einsum("kn,kn->n", X, X)
+    newton = det > 1e-9 * frob2**1.5
+    X = X[:, newton]
+    for _ in range(max_iter):
+        cof = _cofactors(X)
+        inv_t = cof / _det(X)
+        g = np.sqrt(np.sqrt(np.einsum("kn,kn->n", inv_t, inv_t) / np.einsum("kn,kn->n", X, X)))
+        X_new = 0.5 * (g * X + inv_t / g)
+        step = np.abs(X_new - X).max(initial=0.0)
+        X = X_new
+        if step < tol:
+            break
+    R = np.empty_like(T)
+    R[newton] = X.T.reshape(-1, 3, 3)
+    rest = ~newton
+    if rest.any():
+        U, _, Vt = np.linalg.svd(T[rest])
+        flip = np.linalg.det(U @ Vt) < 0
+        U[flip, :, 2] *= -1.0
+        R[rest] = U @ Vt
+    S = np.swapaxes(R, 1, 2) @ T
+    return R, 0.5 * (S + np.swapaxes(S, 1, 2))
+
+
+def _cofactors(X):
+    """Cofactor matrices of 3x3 matrices stored as ``(9, n)`` entries: ``X^-T = cof/det``."""
+    a, b, c, d, e, f, g, h, i = X
+    return np.stack(
+        [e * i - f * h, f * g - d * i, d * h - e * g,
+         c * h - b * i, a * i - c * g, b * g - a * h,
+         b * f - c * e, c * d - a * f, a * e - b * d]
+    )  # fmt: skip
+
+
+def _det(X):
+    """Determinants of 3x3 matrices stored as ``(9, n)`` entries."""
+    a, b, c, d, e, f, g, h, i = X
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
+# -- public API ---------------------------------------------------------------------------
+def encode(reference_vertices, faces, deformed_vertices, consistency="global"):
+    """ACAP features of a deformed mesh relative to a reference with the same faces.
+
+    Parameters
+    ----------
+    reference_vertices : (n, 3) float
+    faces : (m, 3) int
+    deformed_vertices : (n, 3) float
+    consistency : {"global", "greedy", "none"}
+      How rotation logs are chosen: :func:`consistent_log` (default),
+      :func:`greedy_log` rooted at the smallest rotation, or principal logs.
+
+    Returns
+    -------
+    features : (n, 9) float
+    """
+    ref = reference_for(reference_vertices, faces)
+    deformed = np.asarray(deformed_vertices, dtype=np.float64)
+    if deformed.shape != ref.vertices.shape:
+        raise InputError(
+            "deformed", f"has {deformed.shape[0]} vertices, the reference has {len(ref.vertices)}"
+        )
+    if not np.isfinite(deformed).all():
+        bad = int((~np.isfinite(deformed).all(axis=1)).sum())
+        raise InputError("deformed", f"{bad} vertices have NaN or infinite coordinates")
+    R, S = polar(ref.deformation_gradients(deformed))
+    axis, theta = rotations.matrix_to_axis_angle(R)
+    if consistency == "global":
+        omega = consistent_log(axis, theta, ref.edges)
+    elif consistency == "greedy":
+        omega = greedy_log(axis, theta, ref.edges)
+    elif consistency == "none":
+        omega = axis * theta[:, None]
+    else:
+        raise ValueError(f"unknown consistency {consistency!r}")
+    return pack_features(omega, S)
+
+
+def decode(features, reference=None, center=None, chunk=8):
+    """Vertex positions from ACAP features.
+
+    Parameters
+    ----------
+    features : (n, 9) or (k, n, 9) float
+      One part or a batch of parts on the same reference mesh.
+    reference : Template, ACAPReference or (vertices, faces), optional
+      The mesh the features are relative to; default the template box.
+    center : (3,) or (k, 3) float, optional
+      Where to put each decoded part's vertex mean; default the reference's vertex mean
+      (translation is not part of the features).
+    chunk : int
+      Parts solved together: small chunks keep the elementwise work in cache and bound
+      memory on large batches (8 measured fastest here).
+
+    Returns
+    -------
+    vertices : (n, 3) or (k, n, 3) float
+    """
+    ref = as_reference(reference)
+    f = np.asarray(features, dtype=np.float64)
+    single = f.ndim == 2
+    f = f[None] if single else f
+    n = len(ref.vertices)
+    if f.ndim != 3 or f.shape[1:] != (n, N_CHANNELS):
+        raise InputError("features", f"expected (k, {n}, 9) for this reference, got {np.shape(features)}")
+    if not np.isfinite(f).all():
+        raise InputError("features", "contain NaN or infinite values")
+    if center is None:
+        centers = np.broadcast_to(ref.vertices.mean(axis=0), (len(f), 3))
+    else:
+        centers = np.broadcast_to(np.asarray(center, dtype=np.float64).reshape(-1, 3), (len(f), 3))
+    out = np.empty((len(f), n, 3))
+    for lo in range(0, len(f), chunk):
+        T = deformation_from_features(f[lo : lo + chunk])
+        p = ref.solve(ref.rhs(T)).reshape(n, -1, 3).transpose(1, 0, 2)
+        out[lo : lo + chunk] = p - p.mean(axis=1, keepdims=True) + centers[lo : lo + chunk, None]
+    return out[0] if single else out
+
+
+def as_reference(reference=None):
+    """The :class:`ACAPReference` for a Template, an ACAPReference, ``(vertices, faces)``
+    or ``None`` (the template box)."""
+    from acapkit.template import Template, get_template
+
+    if reference is None:
+        return get_template().acap
+    if isinstance(reference, ACAPReference):
+        return reference
+    if isinstance(reference, Template):
+        return reference.acap
+    vertices, faces = reference
+    return reference_for(vertices, faces)

@@ -1,0 +1,187 @@
+"""Geometry-core commands: template, obb, encode, decode, demo."""
+
+import json
+import os
+
+import click
+import numpy as np
+
+from acapkit import acap, meshio, obb
+from acapkit.cli import main
+from acapkit.errors import InputError
+from acapkit.template import get_template
+
+quiet_option = click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+
+
+def fail(exc):
+    """Turn a library error into the one-line CLI error."""
+    return click.ClickException(str(exc))
+
+
+def say(quiet, message):
+    if not quiet:
+        click.echo(message)
+
+
+def _load_reference(path):
+    if path is None:
+        template = get_template()
+        return template.vertices, template.faces
+    return meshio.load_mesh(path)
+
+
+@main.command()
+@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
+              help="OBJ file to write.")
+@quiet_option
+def template(output, quiet):
+    """Write the template box mesh (5402 vertices, 10800 triangles) as OBJ.
+
+    The cube [-0.25, 0.25]^3 with 30 segments per edge, in the vertex order of the
+    published DSG-Net data. Takes well under a second.
+    """
+    t = get_template()
+    try:
+        meshio.save_obj(output, t.vertices, t.faces)
+    except OSError as exc:
+        raise fail(f"{output}: cannot write ({exc.strerror})") from None
+    say(quiet, f"wrote {output}: {t.n_vertices} vertices, {len(t.faces)} faces, sha256 {t.sha256[:12]}")
+
+
+@main.command(name="obb")
+@click.argument("meshes", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON object instead of plain numbers.")
+@click.option("--min-relative-size", default=obb.MIN_RELATIVE_SIZE, show_default=True,
+              help="Smallest edge, as a fraction of the longest (keeps flat parts a volume).")
+@quiet_option
+def obb_command(meshes, as_json, min_relative_size, quiet):
+    """Fit an oriented box to the union of MESHES and print its 12 numbers.
+
+    Output: center(3) size(3) xdir(3) ydir(3), StructureNet's box form (zdir = xdir x
+    ydir). The box is near-minimal in volume (convex-hull based) and its axes follow
+    one canonical rule: each box axis goes to the world axis it is closest to, with
+    xdir and ydir pointing to +x and +y.
+    """
+    try:
+        vertices, _ = meshio.load_union(meshes)
+        box = obb.fit_obb(vertices, min_relative_size=min_relative_size, source=", ".join(meshes))
+    except InputError as exc:
+        raise fail(exc) from None
+    numbers = box.to_structurenet()
+    if as_json:
+        click.echo(json.dumps({"box": numbers.tolist(), "center": box.center.tolist(),
+                               "size": box.size.tolist(), "xdir": box.xdir.tolist(),
+                               "ydir": box.ydir.tolist(), "zdir": box.zdir.tolist(),
+                               "volume": box.volume}))  # fmt: skip
+    else:
+        click.echo(" ".join(f"{x:.9g}" for x in numbers))
+    if not quiet and not as_json:
+        click.echo(f"volume {box.volume:.6g}", err=True)
+
+
+@main.command()
+@click.argument("deformed", type=click.Path(dir_okay=False))
+@click.option("--reference", type=click.Path(dir_okay=False), default=None,
+              help="Reference mesh with the same faces (default: the template box).")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="Where to write the (V, 9) float64 features (.npy).")
+@click.option("--consistency", type=click.Choice(["global", "greedy", "none"]), default="global",
+              show_default=True, help="How rotation logs are chosen across vertices.")
+@quiet_option
+def encode(deformed, reference, output, consistency, quiet):
+    """Encode DEFORMED as ACAP features relative to a reference mesh.
+
+    Writes (V, 9) float64: per vertex [K01 K02 K12 S00 S01 S02 S11 S12 S22], K = log R
+    and S the stretch of the deformation gradient's polar decomposition. About 20 ms
+    for the template.
+    """
+    try:
+        ref_vertices, ref_faces = _load_reference(reference)
+        vertices, faces = meshio.load_mesh(deformed)
+        if len(vertices) != len(ref_vertices):
+            raise InputError(deformed, f"has {len(vertices)} vertices, the reference has {len(ref_vertices)}")
+        if faces.shape != ref_faces.shape or not np.array_equal(faces, ref_faces):
+            raise InputError(deformed, "faces differ from the reference's (encode needs one topology)")
+        features = acap.encode(ref_vertices, ref_faces, vertices, consistency=consistency)
+    except InputError as exc:
+        raise fail(_name_input(exc, {"deformed": deformed, "reference": reference or "template"})) from None
+    _save_npy(output, features)
+    say(quiet, f"wrote {output}: features {features.shape}")
+
+
+@main.command()
+@click.argument("features", type=click.Path(dir_okay=False))
+@click.option("--reference", type=click.Path(dir_okay=False), default=None,
+              help="Reference mesh the features are relative to (default: the template box).")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="OBJ to write.")
+@click.option("--center", nargs=3, type=float, default=None,
+              help="Put the decoded vertex mean here (default: the reference's).")
+@quiet_option
+def decode(features, reference, output, center, quiet):
+    """Decode ACAP FEATURES (.npy, (V, 9)) back into a mesh.
+
+    One cotangent-Laplacian solve, factorised once per reference mesh (a few ms).
+    """
+    try:
+        ref_vertices, ref_faces = _load_reference(reference)
+        f = _load_npy(features)
+        vertices = acap.decode(f, reference=(ref_vertices, ref_faces), center=center)
+    except InputError as exc:
+        raise fail(_name_input(exc, {"features": features, "reference": reference or "template"})) from None
+    try:
+        meshio.save_obj(output, vertices, ref_faces)
+    except OSError as exc:
+        raise fail(f"{output}: cannot write ({exc.strerror})") from None
+    say(quiet, f"wrote {output}: {len(vertices)} vertices")
+
+
+@main.command()
+@click.option("--out", "out_dir", default="demo", show_default=True, type=click.Path(file_okay=False),
+              help="Folder for the demo's files.")
+@quiet_option
+def demo(out_dir, quiet):
+    """Run the quick-start job on a built-in part and write files and a picture.
+
+    Builds a curved chair leg on the template, fits its OBB, encodes it as ACAP
+    features, decodes them back and renders demo.png. A few seconds.
+    """
+    from acapkit.demo import run_demo
+
+    try:
+        summary = run_demo(out_dir)
+    except OSError as exc:
+        raise fail(f"{out_dir}: cannot write ({exc.strerror})") from None
+    if not quiet:
+        err = summary["decode_error_over_diagonal"]
+        click.echo(f"demo part: {summary['vertices']} vertices, max rotation {summary['max_rotation_rad']:.2f} rad")
+        click.echo(f"  OBB      {summary['obb_s'] * 1e3:7.1f} ms   box {np.round(summary['box'][:6], 3).tolist()}")
+        click.echo(f"  encode   {summary['encode_s'] * 1e3:7.1f} ms   (first call builds the template caches)")
+        click.echo(f"  decode   {summary['decode_s'] * 1e3:7.1f} ms   error / diagonal: max {err['max']:.2e}, "
+                   f"mean {err['mean']:.2e}")  # fmt: skip
+        click.echo(f"wrote {os.path.join(out_dir, 'demo.png')} and the meshes, features and summary.json")
+
+
+def _name_input(exc, names):
+    """Re-label a library error with the file the user gave for that input."""
+    return f"{names.get(exc.source, exc.source)}: {exc.reason}"
+
+
+def _load_npy(path):
+    if not os.path.isfile(path):
+        raise InputError(path, "no such file")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise InputError(path, f"not a readable .npy file ({exc})") from None
+
+
+def _save_npy(path, array):
+    directory = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(directory, exist_ok=True)
+        tmp = f"{path}.tmp.{os.getpid()}.npy"
+        np.save(tmp, array)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise fail(f"{path}: cannot write ({exc.strerror})") from None

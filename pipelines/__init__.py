@@ -1,0 +1,4 @@
+"""Orchestration of the preprocessing stages (caching, resume, executors).
+
+It composes :mod:`acapkit` functions and holds no geometry of its own.
+"""

@@ -1,0 +1,177 @@
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from acapkit import acap, deform, meshio, rotations
+from acapkit.errors import InputError
+from acapkit.template import box_mesh, get_template
+from conftest import fixture_path
+
+T = get_template()
+
+
+def bar(length=4.0, width=0.4):
+    """The template stretched into a bar along y: (5402, 3)."""
+    return T.vertices * np.array([width, length, width])
+
+
+def decode_error(deformed, features):
+    """Max vertex error of decode(encode) over the bbox diagonal (translation removed)."""
+    decoded = acap.decode(features, center=deformed.mean(axis=0))
+    return np.linalg.norm(decoded - deformed, axis=1).max() / np.linalg.norm(np.ptp(deformed, axis=0))
+
+
+def test_reproduces_the_authors_cpp_output():
+    ref, faces = meshio.load_mesh(fixture_path("acap_golden", "reference.obj"))
+    deformed, _ = meshio.load_mesh(fixture_path("acap_golden", "deformed.obj"))
+    S_gold = np.loadtxt(fixture_path("acap_golden", "deformed.S.txt")).reshape(-1, 3, 3)
+    K_gold = np.loadtxt(fixture_path("acap_golden", "deformed.LOGR.txt")).reshape(-1, 3, 3)
+    omega, S = acap.unpack_features(acap.encode(ref, faces, deformed))
+    assert np.abs(S - S_gold).max() < 5e-5
+    assert np.abs(rotations.skew(omega) - K_gold).max() < 2e-4
+    assert np.abs(K_gold).max() > np.pi  # rotations beyond pi: consistency mattered
+
+
+def test_identity_and_channel_layout():
+    f = acap.encode(T.vertices, T.faces, T.vertices)
+    assert np.abs(f - acap.IDENTITY_FEATURE).max() < 1e-12
+    R = Rotation.from_rotvec([0.0, 0.0, 0.5]).as_matrix()
+    f = acap.encode(T.vertices, T.faces, T.vertices @ R.T)
+    # K01 = -theta a_z, K02 = theta a_y, K12 = -theta a_x
+    assert np.allclose(f[:, :3], [-0.5, 0.0, 0.0], atol=1e-12)
+    assert np.allclose(acap.pack_features(*acap.unpack_features(f)), f)
+
+
+@pytest.mark.parametrize("rotvec", [[0.3, -1.2, 2.0], [0.0, 0.0, 3.1], [2.5, 1.0, -1.5]])
+def test_similarity_round_trip(rotvec):
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    deformed = 1.7 * T.vertices @ R.T + np.array([1.0, -2.0, 0.5])
+    f = acap.encode(T.vertices, T.faces, deformed)
+    decoded = acap.decode(f, center=deformed.mean(axis=0))
+    assert np.abs(decoded - deformed).max() < 1e-9
+    assert np.allclose(f[:, 3:], 1.7 * acap.IDENTITY_FEATURE[3:], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "name,make",
+    [
+        ("bend", lambda p: deform.bend(p, 1.2, axis=1, toward=0)),
+        ("twist 3 rad", lambda p: deform.twist(p, 3.0, axis=1)),
+        ("anisotropic", lambda p: p * np.array([0.5, 1.3, 2.0])),
+        ("taper + bend", lambda p: deform.bend(deform.taper(p, 0.5), 0.8, toward=2)),
+    ],
+)
+def test_smooth_deformations_decode_within_2e3(name, make):
+    deformed = make(bar())
+    assert decode_error(deformed, acap.encode(T.vertices, T.faces, deformed)) < 2e-3, name
+
+
+def test_large_twist_decodes_within_5e3():
+    deformed = deform.twist(bar(), 10.0, axis=1)
+    assert decode_error(deformed, acap.encode(T.vertices, T.faces, deformed)) < 5e-3
+
+
+def test_reflection_keeps_a_rotation_and_decodes():
+    # a mirror image: det T < 0 everywhere (its normals flip with the winding, so the
+    # normal row makes T only close to the mirror matrix)
+    mirrored = T.vertices * np.array([-1.0, 1.0, 1.0])
+    grads = T.acap.deformation_gradients(mirrored)
+    R, S = acap.polar(grads)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    flipped = np.linalg.det(grads) < 0
+    assert flipped.sum() > 100
+    # the smallest singular direction takes the sign: S = V diag(s1, s2, -s3) V^T
+    eig = np.linalg.eigvalsh(S[flipped])
+    sigma = np.linalg.svd(grads[flipped], compute_uv=False)
+    assert np.allclose(eig[:, 0], -sigma[:, 2]) and (eig[:, 1] > 0).all()
+    assert decode_error(mirrored, acap.encode(T.vertices, T.faces, mirrored)) < 2e-3
+
+
+def test_polar_matches_svd(rng):
+    M = rng.normal(size=(500, 3, 3))
+    M[:250] += 2 * np.eye(3)  # mostly det > 0 (Newton) ...
+    M[-5:] = np.diag([1.0, 1.0, 0.0])  # ... and singular ones (SVD)
+    R, S = acap.polar(M)
+    assert np.abs(R @ S - M).max() < 1e-12
+    assert np.allclose(np.swapaxes(R, 1, 2) @ R, np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    assert np.allclose(S, np.swapaxes(S, 1, 2))
+
+
+def _logs(deformed):
+    R, _ = acap.polar(T.acap.deformation_gradients(deformed))
+    return R, *rotations.matrix_to_axis_angle(R)
+
+
+@pytest.mark.parametrize("angle", [0.0, 2.0, 4.0, 6.5, 10.0])
+def test_consistency_is_never_rougher_than_greedy(angle):
+    R, axis, theta = _logs(deform.twist(bar(), angle, axis=1))
+    greedy = acap.greedy_log(axis, theta, T.edges)
+    best = acap.consistent_log(axis, theta, T.edges)
+    for omega in (greedy, best):  # every choice is a log of the same rotations
+        assert np.abs(rotations.exp_so3(omega) - R).max() < 1e-9
+    principal = axis * theta[:, None]
+    rough = {k: acap.roughness(w, T.edges) for k, w in [("greedy", greedy), ("best", best), ("principal", principal)]}
+    assert rough["best"] <= min(rough["greedy"], rough["principal"]) + 1e-9
+    if np.pi < angle < 2 * np.pi:  # past pi the principal logs flip; consistent ones do not
+        assert rough["best"] < 0.1 * rough["principal"]
+        assert np.linalg.norm(best, axis=1).max() > np.pi
+
+
+def test_root_far_from_identity_breaks_vertex_zero_greedy():
+    # vertex 0 sits at the twisted end (8 rad), far from the identity
+    deformed = deform.twist(bar()[:, [0, 1, 2]] * [1, -1, 1], 8.0, axis=1) * [1, -1, 1]
+    R, axis, theta = _logs(deformed)
+    assert theta[0] > 0.5  # the root rotation is large
+    from_zero = acap.greedy_log(axis, theta, T.edges, root=0)
+    best = acap.consistent_log(axis, theta, T.edges)
+    assert acap.roughness(best, T.edges) <= acap.roughness(from_zero, T.edges)
+    # the smallest-rotation root starts near the identity, so logs near it stay small
+    assert np.linalg.norm(best[np.argmin(theta)]) < 0.5
+
+
+def test_batch_decode_equals_single():
+    parts = np.stack([
+        acap.encode(T.vertices, T.faces, deform.bend(bar(), a, toward=2)) for a in (0.2, 0.9, 1.5)
+    ])
+    centers = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [-1.0, 0.5, 0.0]])
+    batch = acap.decode(parts, center=centers)
+    for k in range(3):
+        single = acap.decode(parts[k], center=centers[k])
+        assert np.abs(batch[k] - single).max() < 1e-12
+        assert np.allclose(single.mean(axis=0), centers[k])
+    assert np.allclose(acap.decode(parts, chunk=2), acap.decode(parts, chunk=64))
+
+
+def test_any_reference_mesh_round_trips(rng):
+    v, f = box_mesh(segments=4, half_extent=1.0)
+    v = v + rng.normal(scale=0.02, size=v.shape)  # irregular triangles, negative cotangents
+    R = Rotation.from_rotvec([0.4, 0.1, -0.7]).as_matrix()
+    feats = acap.encode(v, f, 0.5 * v @ R.T)
+    assert np.abs(acap.decode(feats, reference=(v, f)) - (0.5 * (v - v.mean(0)) @ R.T + v.mean(0))).max() < 1e-9
+
+
+def test_bad_inputs_name_the_reason():
+    with pytest.raises(InputError, match="has 10 vertices"):
+        acap.encode(T.vertices, T.faces, np.zeros((10, 3)))
+    bad = T.vertices.copy()
+    bad[5] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        acap.encode(T.vertices, T.faces, bad)
+    collapsed = T.vertices.copy()
+    collapsed[T.faces[0]] = collapsed[T.faces[0, 0]]
+    with pytest.raises(InputError, match="degenerate"):
+        acap.encode(collapsed, T.faces, T.vertices)
+    with pytest.raises(InputError, match=r"expected \(k, 5402, 9\)"):
+        acap.decode(np.zeros((5402, 8)))
+    with pytest.raises(InputError, match="NaN"):
+        acap.decode(np.full((5402, 9), np.nan))
+    v, f = box_mesh(segments=1)
+    two = (np.vstack([v, v + 3.0]), np.vstack([f, f + len(v)]))
+    with pytest.raises(InputError, match="2 pieces"):
+        acap.decode(np.tile(acap.IDENTITY_FEATURE, (len(two[0]), 1)), reference=two)
+
+
+def test_sexp_rule():
+    x = np.array([-1.0, 0.0, 2.0, np.nan, 1e6])
+    assert np.allclose(acap.sexp(x), [np.exp(-1.0), 1.0, 3.0, 1.0, 1.0])

@@ -1,0 +1,63 @@
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from acapkit import acap, deform  # noqa: E402
+from acapkit.template import box_mesh, get_template  # noqa: E402
+from dsgnet.acap_torch import ACAPDecoder, deformation_from_features  # noqa: E402
+
+T = get_template()
+
+
+def sample_features():
+    bar = T.vertices * np.array([0.3, 2.0, 0.3])
+    shapes = [deform.bend(bar, 1.0, toward=0), deform.twist(bar, 4.0), deform.taper(bar, 0.4) * 1.5]
+    return np.stack([acap.encode(T.vertices, T.faces, s) for s in shapes])
+
+
+def test_matches_numpy_decode():
+    f = sample_features()
+    centers = np.array([[0.0, 0, 0], [1, 2, 3], [-1, 0, 1]])
+    expected = acap.decode(f, center=centers)
+    decoder = ACAPDecoder()
+    got64 = decoder(torch.tensor(f), torch.tensor(centers)).numpy()
+    assert np.abs(got64 - expected).max() < 1e-10
+    got32 = decoder(torch.tensor(f, dtype=torch.float32), torch.tensor(centers, dtype=torch.float32))
+    assert got32.dtype == torch.float32
+    assert np.abs(got32.numpy() - expected).max() < 1e-5
+    # no centre: the reference's vertex mean, as numpy
+    assert np.abs(decoder(torch.tensor(f)).numpy() - acap.decode(f)).max() < 1e-10
+
+
+def test_gradient_flows_to_features():
+    f = torch.tensor(sample_features()[:1], dtype=torch.float32, requires_grad=True)
+    target = torch.tensor(acap.decode(f.detach().numpy() * 1.01), dtype=torch.float32)
+    loss = ((ACAPDecoder()(f) - target) ** 2).sum()
+    loss.backward()
+    assert torch.isfinite(f.grad).all() and f.grad.abs().max() > 0
+
+
+@pytest.mark.parametrize("backend", ["sparse", "dense"])
+def test_gradcheck_small_mesh(backend, rng):
+    v, faces = box_mesh(segments=2)
+    decoder = ACAPDecoder(reference=(v, faces), backend=backend)
+    f = acap.encode(v, faces, v * np.array([1.0, 1.5, 0.7]) + rng.normal(scale=0.01, size=v.shape))
+    x = torch.tensor(f[None], requires_grad=True)
+    assert torch.autograd.gradcheck(lambda y: decoder(y), (x,), eps=1e-6, atol=1e-6)
+    assert np.abs(decoder(x).detach().numpy()[0] - acap.decode(f, reference=(v, faces))).max() < 1e-10
+
+
+def test_gradients_from_features_match_numpy_including_zero_rotation():
+    f = sample_features()[1]
+    f[:10, :3] = 0.0  # exact zero rotation: the small-angle branch
+    t = torch.tensor(f, requires_grad=True)
+    got = deformation_from_features(t)
+    assert np.abs(got.detach().numpy() - acap.deformation_from_features(f)).max() < 1e-12
+    got.sum().backward()
+    assert torch.isfinite(t.grad).all()
+
+
+def test_rejects_wrong_shapes():
+    with pytest.raises(ValueError, match="features must be"):
+        ACAPDecoder()(torch.zeros(2, 10, 9))
