@@ -12,6 +12,7 @@ import os
 import numpy as np
 
 from acapkit.errors import InputError, MeshReadError
+from acapkit.fileio import write_atomic
 
 
 def load_mesh(path):
@@ -87,18 +88,4 @@ def save_obj(path, vertices, faces, colors=None):
     buffer = io.StringIO()
     np.savetxt(buffer, rows, fmt="v" + " %.9g" * rows.shape[1])
     np.savetxt(buffer, f, fmt="f %d %d %d")
-    _write_atomic(path, buffer.getvalue())
-
-
-def _write_atomic(path, text):
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    try:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    write_atomic(path, lambda fh: fh.write(buffer.getvalue()))

@@ -240,7 +240,8 @@ def _tight_box(p):
 
         try:
             with np.errstate(invalid="ignore", divide="ignore"):  # flat hulls have zero volume
-                to_origin, _ = trimesh.bounds.oriented_bounds(p, ordered=False)
+                to_origin, _ = trimesh.bounds.oriented_bounds(_orientation_points(p), ordered=False)
+            # the frame comes from a reduced hull; the box itself bounds every point
             return _box_in_frame(p, _right_handed(np.linalg.inv(to_origin)[:3, :3]))
         except Exception:  # qhull can still fail on nearly degenerate sets; PCA is safe
             pass
@@ -250,6 +251,31 @@ def _tight_box(p):
     else:
         rotation = np.eye(3)
     return _box_in_frame(p, rotation)
+
+
+#: Hull vertices above this are thinned before the orientation search (its cost grows
+#: with the hull's faces: 1 s for a smooth 20k-triangle part, 0.2 s thinned, volume within 0.3%).
+MAX_HULL_POINTS = 600
+
+
+def _orientation_points(p):
+    """Points whose hull's face orientations are searched: the hull's vertices, thinned
+    on a grid (coarsened until at most MAX_HULL_POINTS remain) for smooth, dense parts."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        hull = p[ConvexHull(p).vertices]
+    except (QhullError, ValueError):
+        return p
+    if len(hull) <= MAX_HULL_POINTS:
+        return hull
+    cell = np.ptp(hull, axis=0).max() / 64.0
+    thinned = hull
+    while len(thinned) > MAX_HULL_POINTS:
+        _, keep = np.unique(np.floor(hull / cell), axis=0, return_index=True)
+        thinned = hull[np.sort(keep)]
+        cell *= 1.5
+    return thinned
 
 
 def _box_in_frame(p, rotation):

@@ -9,6 +9,7 @@ import numpy as np
 from acapkit import acap, meshio, obb
 from acapkit.cli import main
 from acapkit.errors import InputError
+from acapkit.fileio import write_atomic
 from acapkit.template import get_template
 
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
@@ -177,11 +178,7 @@ def _load_npy(path):
 
 
 def _save_npy(path, array):
-    directory = os.path.dirname(os.path.abspath(path))
     try:
-        os.makedirs(directory, exist_ok=True)
-        tmp = f"{path}.tmp.{os.getpid()}.npy"
-        np.save(tmp, array)
-        os.replace(tmp, path)
+        write_atomic(path, lambda fh: np.save(fh, array), mode="wb")
     except OSError as exc:
         raise fail(f"{path}: cannot write ({exc.strerror})") from None

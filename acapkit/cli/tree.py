@@ -1,0 +1,184 @@
+"""``acapkit tree show|validate`` and ``acapkit tree-distance``: part trees on the command line."""
+
+import json
+import sys
+import time
+
+import click
+
+from acapkit.cli import main
+from acapkit.errors import InputError
+from acapkit.partnet import read_shape
+from acapkit.parttree import CHECKS, MAX_CHILDREN, format_tree, tree_to_structurenet, validate_tree
+from acapkit.relations import detect_relations
+from acapkit.semantics import CATEGORIES, read_semantics
+from acapkit.treedist import read_tree, tree_distance, tree_size
+
+
+def _semantics_options(command):
+    command = click.option(
+        "--semantics",
+        "semantics_file",
+        type=click.Path(exists=True, dir_okay=False),
+        help="A semantics file of your own (`<id> <full/path> <leaf|subcomponents>` lines).",
+    )(command)
+    return click.option(
+        "--category",
+        type=click.Choice(CATEGORIES),
+        help="Category whose label set to use (default: guessed from the root label; "
+        "`chair` gives Chair, not SynChair).",
+    )(command)
+
+
+def _semantics(category, semantics_file):
+    if category and semantics_file:
+        raise click.UsageError("give --category or --semantics, not both")
+    if semantics_file:
+        try:
+            return read_semantics(semantics_file)
+        except InputError as exc:
+            raise click.ClickException(str(exc)) from None
+    return category
+
+
+@main.group()
+def tree():
+    """Part trees: show one, validate many (PartNet folders or StructureNet JSON)."""
+
+
+@tree.command()
+@click.argument("path", type=click.Path())
+@_semantics_options
+@click.option(
+    "--relations/--no-relations",
+    default=True,
+    help="For a PartNet folder, detect ADJ and symmetry edges (default: on). "
+    "StructureNet JSON shows the edges it stores.",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the tree as StructureNet JSON instead of text.")
+@click.option("--quiet", "-q", is_flag=True, help="Print the tree only.")
+def show(path, category, semantics_file, relations, as_json, quiet):
+    """Print the part tree of PATH: labels, ids, semantic ids, boxes and edges.
+
+    PATH is a PartNet shape folder (result_after_merging.json or result.json plus
+    objs/) or a StructureNet JSON file. A PartNet folder is read with its meshes, boxes
+    are fitted and, unless --no-relations, relations detected: seconds for a typical
+    shape. With --json the output is StructureNet JSON (redirect it to convert a PartNet
+    shape). Writes nothing.
+    """
+    semantics = _semantics(category, semantics_file)
+    try:
+        shape = read_shape(path, semantics)
+        if relations and shape.has_geometry:
+            detect_relations(shape)
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(json.dumps(tree_to_structurenet(shape)) if as_json else format_tree(shape))
+    if not quiet:
+        n_nodes = len(shape.nodes())
+        n_edges = sum(len(node.edges) for node in shape.nodes())
+        category_name = "no known category" if shape.semantics is None else shape.semantics.category
+        click.echo(f"{n_nodes} nodes, {len(shape.leaves())} leaves, {n_edges} edges ({category_name})", err=True)
+
+
+@tree.command()
+@click.argument("paths", nargs=-1, required=True, type=click.Path())
+@_semantics_options
+@click.option("--max-children", default=MAX_CHILDREN, show_default=True, help="Most children a parent may have.")
+@click.option("--quiet", "-q", is_flag=True, help="Print rejections only: no accepted shapes, progress or summary.")
+def validate(paths, category, semantics_file, max_children, quiet):
+    """Check shapes for training: print each rejection with its reason.
+
+    Each PATH is a PartNet shape folder or a StructureNet JSON file. A shape is rejected
+    for unreadable input (malformed JSON, missing OBJ files) or by a filter: a cycle,
+    duplicate ids, an unlabeled ("other") part, a label missing from the semantics, more
+    than --max-children children under a parent, or an empty leaf. One line per
+    reason, `PATH: node: reason`; a bad shape never stops the others. Exits with 1 when
+    any shape is rejected. PartNet folders are read with their meshes (about a second
+    per shape).
+    """
+    semantics = _semantics(category, semantics_file)
+    progress = _Progress(len(paths), quiet)
+    counts = {check: 0 for check in ("unreadable",) + CHECKS}
+    rejected = 0
+    for path in paths:
+        try:
+            shape = read_shape(path, semantics)
+        except InputError as exc:  # its message starts with the path (or a file in it)
+            lines, checks = [str(exc)], ["unreadable"]
+        else:
+            found = validate_tree(shape, max_children=max_children)
+            lines, checks = [f"{path}: {r}" for r in found], [r.check for r in found]
+        for line, check in zip(lines, checks):
+            counts[check] += 1
+            progress.echo(line)
+        rejected += bool(lines)
+        if not lines and not quiet:
+            progress.echo(f"{path}: ok")
+        progress.advance()
+    progress.done()
+    if not quiet:
+        click.echo(f"{len(paths)} shapes: {len(paths) - rejected} accepted, {rejected} rejected", err=True)
+        for check, count in counts.items():
+            if count:
+                click.echo(f"  {check:<18} {count}", err=True)
+    if rejected:
+        sys.exit(1)
+
+
+@main.command("tree-distance")
+@click.argument("trees", nargs=-1, required=True, type=click.Path())
+@click.option("--quiet", "-q", is_flag=True, help="Print the mean only.")
+def tree_distance_command(trees, quiet):
+    """HierInsSeg tree edit distance of predicted part trees to ground truth.
+
+    TREES are pairs GT.json PRED.json [GT2.json PRED2.json ...]: JSON trees whose nodes
+    have `label` and optional `children` (StructureNet JSON qualifies). Prints per pair
+    d(gt, pred), the gt node count and the score d / nodes, then on the last line the
+    mean score over the pairs, with 6 decimals. A pair that cannot be read is reported
+    on stderr and left out of the mean (exit code 1). Fast: milliseconds per pair.
+    """
+    if len(trees) % 2:
+        raise click.UsageError(f"expected pairs GT PRED, got {len(trees)} paths")
+    scores, failed = [], 0
+    for gt_path, pred_path in zip(trees[0::2], trees[1::2]):
+        try:
+            gt, pred = read_tree(gt_path), read_tree(pred_path)
+        except InputError as exc:
+            failed += 1
+            click.echo(f"error: {exc}", err=True)
+            continue
+        distance, size = tree_distance(gt, pred), tree_size(gt)
+        scores.append(distance / size)
+        if not quiet:
+            click.echo(f"{gt_path} {pred_path}: distance {distance}, gt nodes {size}, score {scores[-1]:.6f}")
+    if not scores:
+        raise click.ClickException("no pair could be scored")
+    click.echo(f"{sum(scores) / len(scores):.6f}")
+    if failed:
+        sys.exit(1)
+
+
+class _Progress:
+    """Count, rate and ETA on stderr (a terminal only), kept below the output lines."""
+
+    def __init__(self, total, quiet):
+        self.total, self.count, self.start = total, 0, time.monotonic()
+        self.live = not quiet and sys.stderr.isatty()
+
+    def echo(self, line):
+        if self.live:
+            click.echo("\r\033[K", nl=False, err=True)  # clear the status line first
+        click.echo(line)
+
+    def advance(self):
+        self.count += 1
+        if self.live:
+            elapsed = time.monotonic() - self.start
+            rate = self.count / elapsed if elapsed > 0 else 0.0
+            eta = (self.total - self.count) / rate if rate > 0 else 0.0
+            click.echo(f"\r\033[K{self.count}/{self.total}  {rate:.1f}/s  ETA {eta:.0f} s", nl=False, err=True)
+
+    def done(self):
+        if self.live:
+            click.echo("\r\033[K", nl=False, err=True)
