@@ -256,6 +256,8 @@ def _tight_box(p):
 #: Hull vertices above this are thinned before the orientation search (its cost grows
 #: with the hull's faces: 1 s for a smooth 20k-triangle part, 0.2 s thinned, volume within 0.3%).
 MAX_HULL_POINTS = 600
+#: Points above this are sampled (deterministically) before the hull is taken.
+MAX_ORIENTATION_INPUT = 20000
 
 
 def _orientation_points(p):
@@ -263,13 +265,16 @@ def _orientation_points(p):
     on a grid (coarsened until at most MAX_HULL_POINTS remain) for smooth, dense parts."""
     from scipy.spatial import ConvexHull, QhullError
 
+    if len(p) > MAX_ORIENTATION_INPUT:  # a smooth million-vertex part is all hull: sample it
+        p = p[np.random.default_rng(0).choice(len(p), MAX_ORIENTATION_INPUT, replace=False)]
     try:
         hull = p[ConvexHull(p).vertices]
     except (QhullError, ValueError):
         return p
     if len(hull) <= MAX_HULL_POINTS:
         return hull
-    cell = np.ptp(hull, axis=0).max() / 64.0
+    # a surface of extent e holds about (e / cell)^2 cells: start near the target count
+    cell = np.ptp(hull, axis=0).max() / (2.0 * np.sqrt(MAX_HULL_POINTS))
     thinned = hull
     while len(thinned) > MAX_HULL_POINTS:
         _, keep = np.unique(np.floor(hull / cell), axis=0, return_index=True)

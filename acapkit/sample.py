@@ -11,7 +11,7 @@ from acapkit.errors import InputError
 from acapkit.topology import face_areas
 
 
-def sample_surface(vertices, faces, count, seed=0):
+def sample_surface(vertices, faces, count, seed=0, return_faces=False):
     """Points spread uniformly over a mesh's surface (area-weighted faces, uniform in each).
 
     A mesh without area (every triangle degenerate) is sampled at its face vertices.
@@ -22,10 +22,13 @@ def sample_surface(vertices, faces, count, seed=0):
     faces : (m, 3) int
     count : int
     seed : int
+    return_faces : bool
+      Also return the index of the face each point lies on.
 
     Returns
     -------
     points : (count, 3) float
+    faces : (count,) int, only with ``return_faces``
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -35,13 +38,16 @@ def sample_surface(vertices, faces, count, seed=0):
     area = face_areas(v, f)
     total = area.sum()
     if not total > 0:
-        return v[f.ravel()[rng.integers(0, f.size, count)]]
+        corner = rng.integers(0, f.size, count)
+        points = v[f.ravel()[corner]]
+        return (points, corner // 3) if return_faces else points
     cdf = np.cumsum(area) / total
     face = np.minimum(np.searchsorted(cdf, rng.random(count), side="right"), len(f) - 1)
     r1, r2 = rng.random((2, count))
     s = np.sqrt(r1)  # sqrt makes the barycentric samples uniform over the triangle
     weights = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)
-    return np.einsum("ij,ijk->ik", weights, v[f[face]])
+    points = np.einsum("ij,ijk->ik", weights, v[f[face]])
+    return (points, face) if return_faces else points
 
 
 def surface_centroid(vertices, faces):

@@ -1,0 +1,55 @@
+"""`acapkit register`: deform the template onto a part mesh."""
+
+import json
+
+import click
+
+from acapkit import meshio, registration
+from acapkit.cli import main
+from acapkit.errors import InputError
+from acapkit.fileio import write_atomic
+from acapkit.template import get_template
+
+
+@main.command()
+@click.argument("meshes", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="OBJ of the registered template (5402 vertices, template faces).")
+@click.option("--report", "report_path", type=click.Path(dir_okay=False), default=None,
+              help="JSON file for the quality report and the OBB.")
+@click.option("--seed", default=0, show_default=True, help="Surface-sampling seed (results are deterministic).")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+def register(meshes, output, report_path, seed, quiet):
+    """Register the template box onto a part: the union of MESHES (one PartNet leaf).
+
+    The template is placed into the part's oriented box and deformed onto its surface
+    (coarse-to-fine non-rigid ICP with a local-rigidity regulariser). The mesh is
+    cleaned first (duplicate vertices welded, degenerate faces dropped); huge meshes
+    are sampled, so the time stays about a second or two per part.
+
+    Prints the quality: symmetric Chamfer distance (mean) and Hausdorff distance over
+    the part's bounding-box diagonal, inverted triangles and the smallest
+    deformation-gradient determinant.
+    """
+    source = ", ".join(meshes)
+    try:
+        vertices, faces = meshio.load_union(meshes)
+        result = registration.register(vertices, faces, registration.Options(seed=seed), source=source)
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from None
+    template_faces = get_template().faces
+    try:
+        meshio.save_obj(output, result.vertices, template_faces)
+        if report_path:
+            data = {"inputs": list(meshes), "output": output, "box": result.box.to_structurenet().tolist(),
+                    **result.report}  # fmt: skip
+            write_atomic(report_path, lambda fh: json.dump(data, fh, indent=1, sort_keys=True))
+    except OSError as exc:
+        raise click.ClickException(f"{exc.filename or output}: cannot write ({exc.strerror})") from None
+    if not quiet:
+        r = result.report
+        click.echo(
+            f"{source}: chamfer {r['chamfer_mean']:.2e}  hausdorff {r['hausdorff']:.2e} (of the diagonal)  "
+            f"inverted {r['inverted_triangles']}  min det {r['min_det']:.3f}  {r['seconds']:.2f} s"
+        )
+        click.echo(f"wrote {output}" + (f" and {report_path}" if report_path else ""))

@@ -1,0 +1,516 @@
+"""Non-rigid registration of the template box onto part meshes.
+
+The template is placed into the part's oriented box and deformed onto the part's
+surface by a Gauss-Newton non-rigid ICP (in the spirit of Zollhofer et al.):
+
+- data terms: every template vertex is pulled to the tangent plane of its nearest target
+  sample (point-to-plane), and a subset of target samples pulls its nearest template
+  vertex (point-to-point), so thin protrusions and concave corners get covered;
+- a local-rigidity (ARAP) regulariser about the placed template, with per-vertex
+  rotations re-estimated each iteration and a weight that decays geometrically;
+- one sparse linear solve per iteration (the three coordinates share the matrix).
+
+The target is sampled (area-weighted), so the cost does not grow with its triangle
+count beyond the sampling itself; coordinates are normalised by the part's bounding-box
+diagonal, so every weight is scale-free. The result keeps the template's vertex order
+and faces: its ACAP features relative to the undeformed template describe the part.
+"""
+
+import functools
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from acapkit import acap, obb, topology
+from acapkit.errors import InputError
+from acapkit.proximity import closest_points_on_triangles, points_to_mesh_distance
+from acapkit.sample import sample_surface
+from acapkit.template import get_template
+
+
+@dataclass(frozen=True)
+class Options:
+    """Registration settings (defaults tuned on the procedural benchmark parts).
+
+    Attributes
+    ----------
+    levels : tuple of (segments, iterations, rigidity_start, rigidity_end)
+      Coarse to fine: the template subdivided ``segments`` times per cube edge (30 is
+      the template itself, and must come last), the Gauss-Newton iterations on it and
+      its ARAP weight schedule (geometric). Each level starts from the previous one's
+      result, interpolated.
+    samples : int              target surface samples (point-to-plane targets)
+    reverse_samples : int      of those, how many pull the template's closest point
+    reverse_weight : float     weight of that pull (fades out over each level)
+    min_facing : float         cosine below which a vertex ignores a sample facing away
+    seed : int                 sampling seed (results are deterministic)
+    report_samples : int       surface samples per side for the quality report
+    """
+
+    levels: tuple = ((15, 25, 2.0, 0.1), (30, 8, 0.3, 0.1))
+    samples: int = 30000
+    reverse_samples: int = 3000
+    reverse_weight: float = 1.0
+    min_facing: float = 0.3
+    seed: int = 0
+    report_samples: int = 10000
+
+
+@dataclass
+class Registration:
+    """A registered template and how well it fits.
+
+    Attributes
+    ----------
+    vertices : (5402, 3) float   the deformed template, in the part's coordinates
+    box : Box                    the part's OBB the template started from
+    report : dict                :func:`quality_report` plus cleaning and timing notes
+    """
+
+    vertices: np.ndarray
+    box: obb.Box
+    report: dict = field(default_factory=dict)
+
+
+def clean_mesh(vertices, faces, source="part"):
+    """Weld duplicated vertices and drop degenerate or non-finite faces, keeping the shape.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+
+    Returns
+    -------
+    vertices : (k, 3) float   only the vertices some kept face uses
+    faces : (l, 3) int
+    notes : dict              counts of what was welded and dropped
+
+    Raises
+    ------
+    InputError
+      Nothing with area is left (empty mesh, all NaN, all degenerate).
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces).reshape(-1, 3)
+    if len(v) == 0 or len(f) == 0:
+        raise InputError(source, "empty mesh (no vertices or no faces)")
+    f = f.astype(np.int64)
+    in_range = ((f >= 0) & (f < len(v))).all(axis=1)
+    finite = np.isfinite(v).all(axis=1)
+    keep = in_range.copy()
+    keep[in_range] = finite[f[in_range]].all(axis=1)
+    notes = {"input_vertices": len(v), "input_faces": len(f), "dropped_non_finite_or_bad_faces": int((~keep).sum())}
+    f = f[keep]
+    if len(f) == 0:
+        raise InputError(source, "no face with finite vertices")
+    # weld: vertices equal up to 1e-9 of the extent become one
+    used = np.unique(f)
+    extent = float(np.ptp(v[used], axis=0).max())
+    if extent <= 0:
+        raise InputError(source, "zero-size mesh (all vertices coincide)")
+    key = np.round(v[used] / (extent * 1e-9)).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    remap = np.empty(len(v), dtype=np.int64)
+    remap[used] = inverse.ravel()
+    f = remap[f]
+    v = v[used][first]
+    notes["welded_vertices"] = int(len(used) - len(v))
+    # drop faces that collapse (repeated index or no area)
+    area = topology.face_areas(v, f)
+    good = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2]) & (area > (extent * 1e-12) ** 2)
+    notes["dropped_degenerate_faces"] = int((~good).sum())
+    f = f[good]
+    if len(f) == 0:
+        raise InputError(source, "every face is degenerate (no surface area)")
+    used = np.unique(f)
+    remap = np.full(len(v), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f], notes
+
+
+class _Level:
+    """What every registration reuses about one template resolution."""
+
+    def __init__(self, segments):
+        from acapkit.template import box_mesh
+
+        if segments == 30:
+            t = get_template()
+            vertices, faces, ref = t.vertices, t.faces, t.acap
+        else:
+            vertices, faces = box_mesh(segments)
+            ref = acap.ACAPReference(vertices, faces)
+        n = len(vertices)
+        self.vertices, self.faces, self.acap = vertices, faces, ref
+        # uniform edge weights: the template's cotangent weights vanish on quad diagonals,
+        # which would leave shear unregularised
+        self.laplacian = topology.laplacian(ref.edges, np.ones(len(ref.edges)), n).tocsr()
+        e = vertices[ref.src] - vertices[ref.dst]
+        self.arap_operator = acap._one_ring_operator(ref.src, ref.dst, e, n)
+        self.neighbors = topology.adjacency(ref.edges, n)
+        self.degree = np.asarray(self.neighbors.sum(axis=1)).ravel()
+        # faces around each vertex, padded with -1 (closest-point queries)
+        vf = topology.vertex_face_incidence(faces, n).tocsr()
+        width = int(np.diff(vf.indptr).max())
+        self.vertex_faces = -np.ones((n, width), dtype=np.int64)
+        for k in range(width):
+            has = np.diff(vf.indptr) > k
+            self.vertex_faces[has, k] = vf.indices[vf.indptr[:-1][has] + k]
+
+    def arap_rhs(self, rotations_times_box):
+        """``b_i = sum_j (R_i + R_j) B e_ij`` for ``(n, 3, 3)`` matrices ``R_i B``, ``(n, 3)``."""
+        return (self.arap_operator @ rotations_times_box.reshape(-1)).reshape(-1, 3)
+
+    def upsample_from(self, coarse):
+        """Sparse ``(n, n_coarse)`` map: barycentric interpolation of a coarser level's
+        vertices at this level's vertices (both tile the same cube)."""
+        tri = coarse.vertices[coarse.faces]
+        _, cand = cKDTree(tri.mean(axis=1)).query(self.vertices, k=8)
+        best = np.zeros(len(self.vertices), dtype=np.int64)
+        best_d = np.full(len(self.vertices), np.inf)
+        for k in range(cand.shape[1]):
+            c = closest_points_on_triangles(self.vertices, tri[cand[:, k]])
+            d = np.linalg.norm(c - self.vertices, axis=1)
+            better = d < best_d - 1e-12
+            best[better], best_d[better] = cand[better, k], d[better]
+        bary = _barycentric(self.vertices, tri[best])
+        rows = np.repeat(np.arange(len(self.vertices)), 3)
+        shape = (len(self.vertices), len(coarse.vertices))
+        return sp.csr_matrix((bary.ravel(), (rows, coarse.faces[best].ravel())), shape=shape)
+
+
+@functools.lru_cache(maxsize=4)
+def _level(segments):
+    return _Level(segments)
+
+
+@functools.lru_cache(maxsize=4)
+def _upsampling(fine, coarse):
+    return _level(fine).upsample_from(_level(coarse))
+
+
+def register(vertices, faces, options=Options(), source="part"):
+    """Deform the template onto a part mesh.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+      The part: any triangle soup (several components, duplicated vertices, not
+      watertight are all fine); it is cleaned first (:func:`clean_mesh`).
+    options : Options
+    source : str   names the part in errors
+
+    Returns
+    -------
+    Registration
+
+    Raises
+    ------
+    InputError
+      Nothing usable in the mesh.
+    """
+    if not options.levels or options.levels[-1][0] != 30:
+        raise ValueError("the last registration level must be the template (30 segments)")
+    start = time.perf_counter()
+    v, f, notes = clean_mesh(vertices, faces, source)
+    box = obb.fit_obb(v, source=source)
+    # normalised frame: centred on the box, unit bounding-box diagonal
+    centre = box.center
+    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
+    target_v = (v - centre) / scale
+    samples, sample_faces = sample_surface(target_v, f, options.samples, options.seed, return_faces=True)
+    normals = outward_normals(target_v, f, (box.rotation, box.size / scale))[sample_faces]
+    reverse = samples[:: max(1, len(samples) // options.reverse_samples)]
+
+    # the template placed in the box (the ARAP rest shape): x = B p, B = R diag(size) * 2
+    B = box.rotation * (box.size * 2.0) / scale
+    spacing = np.sqrt(topology.face_areas(target_v, f).sum() / len(samples))  # between samples
+    target = _Target(samples, normals, spacing)
+    x, previous = None, None
+    for segments, iterations, rigid0, rigid1 in options.levels:
+        level = _level(segments)
+        x = level.vertices @ B.T if x is None else _upsampling(segments, previous) @ x
+        x = _fit_level(level, x, B, target, reverse, iterations, (rigid0, rigid1), options)
+        previous = segments
+    x, untangle_steps = _untangle(x, level, target.project)
+    registered = x * scale + centre
+    seconds = time.perf_counter() - start
+    report = quality_report(registered, v, f, options.report_samples, options.seed, box=box)
+    report.update(
+        cleaning=notes,
+        untangle_steps=untangle_steps,
+        seconds=round(seconds, 4),
+        report_seconds=round(time.perf_counter() - start - seconds, 4),
+    )
+    return Registration(registered, box, report)
+
+
+class _Target:
+    """The part as the registration sees it: oriented surface samples and a KD-tree."""
+
+    def __init__(self, samples, normals, spacing):
+        self.samples, self.normals, self.spacing = samples, normals, spacing
+        self.tree = cKDTree(samples)
+
+    def nearest(self, points):
+        """Nearest samples' positions and normals, ``(k, 3)`` each."""
+        _, i = self.tree.query(points)
+        return self.samples[i], self.normals[i]
+
+    def project(self, points):
+        """Feet of points on the tangent planes of their nearest samples, ``(k, 3)``."""
+        s, nrm = self.nearest(points)
+        return points - np.einsum("ij,ij->i", points - s, nrm)[:, None] * nrm
+
+
+def _fit_level(level, x, B, target, reverse, iterations, rigidity, options):
+    """Gauss-Newton iterations of the non-rigid ICP on one template resolution."""
+    n = len(x)
+    faces = level.faces
+    rest = level.vertices @ B.T
+    rest_normals = topology.vertex_normals(rest, faces)
+    rest_edges = rest[level.acap.src] - rest[level.acap.dst]
+    normal_weight = float(np.einsum("ij,ij->i", rest_edges, rest_edges).mean())
+    w_reverse = options.reverse_weight * n / len(reverse)
+    rigid0, rigid1 = rigidity
+    for k in range(iterations):
+        progress = k / max(iterations - 1, 1)
+        lam = rigid0 * (rigid1 / rigid0) ** progress
+        normals_x = topology.vertex_normals(x, faces)
+        # forward: template vertex -> tangent plane of its nearest sample, where the
+        # surfaces face the same way (so the two sides of a thin panel stay apart)
+        s, nrm = target.nearest(x)
+        foot = x - np.einsum("ij,ij->i", x - s, nrm)[:, None] * nrm
+        weight = np.where(np.einsum("ij,ij->i", normals_x, nrm) > options.min_facing, 1.0, 0.0)
+        data = sp.diags(weight)
+        rhs = weight[:, None] * foot
+        # reverse: target samples far from the template pull the closest point of the
+        # template's surface (barycentric, so the pull spreads over a triangle); it
+        # fades out, having done its job of covering what the box start missed
+        rev_w = w_reverse * (1.0 - progress)
+        if rev_w > 0:
+            W, far = _closest_on_template(level, x, reverse, 2.0 * target.spacing)
+            if len(far):
+                data = data + rev_w * (W.T @ W)
+                rhs += rev_w * (W.T @ reverse[far])
+        # ARAP rotations: polar factors of the one-ring covariances between the current
+        # shape and the placed template, with the vertex normals as one more pair so
+        # flat one-rings have full rank (the identity for x = rest)
+        cov = (level.acap._encode_operator @ x.reshape(-1)).reshape(n, 3, 3) @ B.T
+        cov += normal_weight * normals_x[:, :, None] * rest_normals[:, None, :]
+        R, _ = acap.polar(cov)
+        rhs += lam * level.arap_rhs(R @ B)
+        A = ((2.0 * lam) * level.laplacian + data).tocsr()
+        x = _block_cg(A, rhs, x)
+    return x
+
+
+def _block_cg(A, B, X, tol=1e-8, max_iter=200):
+    """Jacobi-preconditioned conjugate gradients on the columns of ``B`` at once.
+
+    ``A`` is symmetric positive definite (a Laplacian plus a positive diagonal) and
+    ``X`` the previous iterate, so a few dozen products suffice: far cheaper than a
+    new factorisation each iteration.
+    """
+    inv_diag = 1.0 / A.diagonal()
+    R = B - A @ X
+    Z = inv_diag[:, None] * R
+    P = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    limit = tol * np.linalg.norm(B, axis=0).max()
+    for _ in range(max_iter):
+        if np.linalg.norm(R, axis=0).max() <= limit:
+            break
+        AP = A @ P
+        alpha = rz / np.maximum(np.einsum("ij,ij->j", P, AP), 1e-300)
+        X = X + alpha * P
+        R = R - alpha * AP
+        Z = inv_diag[:, None] * R
+        rz_new = np.einsum("ij,ij->j", R, Z)
+        P = Z + (rz_new / np.maximum(rz, 1e-300)) * P
+        rz = rz_new
+    return X
+
+
+def quality_report(registered, target_vertices, target_faces, samples=10000, seed=0, box=None):
+    """How well a registered template fits a part.
+
+    Parameters
+    ----------
+    registered : (5402, 3) float    the deformed template
+    target_vertices : (n, 3) float
+    target_faces : (m, 3) int
+    samples : int                   surface samples on each side (>= 10k for the report)
+    box : Box, optional             the OBB the template started from (for ``min_det``)
+
+    Returns
+    -------
+    dict
+      ``chamfer_mean`` / ``chamfer_mean_sq``: the symmetric Chamfer distance (mean of the
+      two directions' mean distance / mean squared distance, exact point-to-surface),
+      ``hausdorff``: the larger of the two directions' maxima, all over the part's
+      bounding-box diagonal (squared: over the diagonal squared); ``inverted_triangles``:
+      faces whose normal points against the normal the local deformation predicts
+      (``cof(T) n`` with ``T`` the mean vertex deformation gradient); ``min_det``: the
+      smallest per-vertex deformation-gradient determinant relative to the template
+      placed in ``box`` (1 = volume kept, <= 0 = inverted); ``diagonal``.
+    """
+    t = get_template()
+    diag = float(np.linalg.norm(np.ptp(target_vertices, axis=0)))
+    a = sample_surface(registered, t.faces, samples, seed)
+    b = sample_surface(target_vertices, target_faces, samples, seed + 1)
+    d_ab = points_to_mesh_distance(a, target_vertices, target_faces) / diag
+    d_ba = points_to_mesh_distance(b, registered, t.faces) / diag
+    T = t.acap.deformation_gradients(registered)
+    inverted = count_inverted(registered, T)
+    det = np.linalg.det(T)
+    if box is not None:
+        det = det / np.linalg.det(box.rotation * (box.size * 2.0))
+    return {
+        "chamfer_mean": float(0.5 * (d_ab.mean() + d_ba.mean())),
+        "chamfer_mean_sq": float(0.5 * ((d_ab**2).mean() + (d_ba**2).mean())),
+        "hausdorff": float(max(d_ab.max(), d_ba.max())),
+        "inverted_triangles": int(inverted),
+        "min_det": float(det.min()),
+        "diagonal": diag,
+        "samples": int(samples),
+    }
+
+
+def count_inverted(registered, gradients=None):
+    """Faces of a registered template folded over against their neighbourhood, an int.
+
+    A face is inverted when its normal and the template face's normal carried by the
+    mean deformation gradient of its corners (``cof(T) n``) point apart.
+    """
+    return int(_inverted_faces(registered, gradients).sum())
+
+
+def _inverted_faces(registered, gradients=None):
+    """``(10800,) bool``: the faces :func:`count_inverted` counts."""
+    t = get_template()
+    T = t.acap.deformation_gradients(registered) if gradients is None else gradients
+    Tf = T[t.faces].mean(axis=1)
+    cof = np.stack(
+        [topology.cross(Tf[:, 1], Tf[:, 2]), topology.cross(Tf[:, 2], Tf[:, 0]), topology.cross(Tf[:, 0], Tf[:, 1])],
+        axis=1,
+    )
+    predicted = np.einsum("fij,fj->fi", cof, _face_normals(t.vertices, t.faces))
+    return np.einsum("fi,fi->f", predicted, _face_normals(registered, t.faces)) <= 0
+
+
+def outward_normals(vertices, faces, frame):
+    """Unit face normals turned to point out of the part, ``(m, 3)``.
+
+    Part meshes are often wound inconsistently. Each connected piece whose winding is
+    consistent keeps its relative orientation and is flipped as a whole: by its signed
+    volume if it is closed, else by an area-weighted vote against the outward normal of
+    the nearest face of the part's box; faces of inconsistently wound pieces vote one
+    by one.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float       the part, centred on its box
+    faces : (m, 3) int
+    frame : ((3, 3) float, (3,) float)   the box's rotation and size in these units
+    """
+    import trimesh
+
+    rotation, size = frame
+    normals = _face_normals(vertices, faces)
+    tri = vertices[faces]
+    area = topology.face_areas(vertices, faces)
+    # the box face outward normal nearest each face centroid (in box units)
+    local = (tri.mean(axis=1) @ rotation) / np.maximum(size / 2.0, 1e-12)
+    axis = np.argmax(np.abs(local), axis=1)
+    box_normal = rotation[:, axis].T * np.sign(local[np.arange(len(local)), axis])[:, None]
+    vote = np.einsum("ij,ij->i", normals, box_normal) * area
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    pieces = trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(faces)), min_len=1)
+    sign = np.sign(vote)
+    for piece in pieces:
+        sub = trimesh.Trimesh(vertices, faces[piece], process=False)
+        if not sub.is_winding_consistent:
+            continue  # face-by-face votes
+        if sub.is_watertight:
+            signed = np.einsum("ij,ij->", tri[piece, 0], topology.cross(tri[piece, 1], tri[piece, 2]))
+            sign[piece] = 1.0 if signed >= 0 else -1.0
+        else:
+            sign[piece] = 1.0 if vote[piece].sum() >= 0 else -1.0
+    return normals * np.where(sign == 0, 1.0, sign)[:, None]
+
+
+def _untangle(x, level, project, max_steps=30, rings=2):
+    """Relax fold-overs: Laplacian-smooth the vertices around inverted faces (and
+    ``rings`` rings beyond), re-project them onto the target, until none is left.
+
+    Returns the relaxed vertices and the number of steps taken (0: nothing to do).
+    """
+    faces = level.faces
+    for step in range(max_steps):
+        bad = _inverted_faces(x)
+        if not bad.any():
+            return x, step
+        region = np.zeros(len(x), dtype=bool)
+        region[faces[bad].ravel()] = True
+        for _ in range(rings):
+            region |= (level.neighbors @ region.astype(np.float64)) > 0
+        idx = np.flatnonzero(region)
+        smooth = (level.neighbors[idx] @ x) / level.degree[idx, None]
+        x = x.copy()
+        x[idx] = project(smooth)
+    return x, max_steps
+
+
+def _closest_on_template(level, x, points, min_gap):
+    """Closest template-surface points to those ``points`` farther than ``min_gap``.
+
+    The candidates are the faces around each point's nearest template vertex.
+
+    Returns
+    -------
+    W : (k, n) sparse   barycentric weights of the closest points of the far points
+    far : (k,) int      which of ``points`` they are
+    """
+    gap, vertex = cKDTree(x).query(points)
+    far = np.flatnonzero(gap > min_gap)
+    if len(far) == 0:
+        return None, far
+    cand = level.vertex_faces[vertex[far]]  # (k, w), -1 padded
+    p = points[far]
+    best, best_d = np.zeros(len(far), dtype=np.int64), np.full(len(far), np.inf)
+    best_c = np.zeros((len(far), 3))
+    for k in range(cand.shape[1]):
+        ok = cand[:, k] >= 0
+        c = closest_points_on_triangles(p[ok], x[level.faces[cand[ok, k]]])
+        d = np.linalg.norm(c - p[ok], axis=1)
+        idx = np.flatnonzero(ok)
+        better = d < best_d[idx]
+        best[idx[better]], best_d[idx[better]], best_c[idx[better]] = cand[idx[better], k], d[better], c[better]
+    bary = _barycentric(best_c, x[level.faces[best]])
+    rows = np.repeat(np.arange(len(far)), 3)
+    W = sp.csr_matrix((bary.ravel(), (rows, level.faces[best].ravel())), shape=(len(far), len(x)))
+    return W, far
+
+
+def _barycentric(p, tri):
+    """Barycentric coordinates ``(k, 3)`` of points ``(k, 3)`` in triangles ``(k, 3, 3)``."""
+    v0, v1 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    v2 = p - tri[:, 0]
+    d00, d01, d11 = (np.einsum("ij,ij->i", a, b) for a, b in ((v0, v0), (v0, v1), (v1, v1)))
+    d20, d21 = np.einsum("ij,ij->i", v2, v0), np.einsum("ij,ij->i", v2, v1)
+    denom = np.maximum(d00 * d11 - d01 * d01, 1e-300)
+    b1 = (d11 * d20 - d01 * d21) / denom
+    b2 = (d00 * d21 - d01 * d20) / denom
+    return np.clip(np.stack([1.0 - b1 - b2, b1, b2], axis=1), 0.0, 1.0)
+
+
+def _face_normals(vertices, faces):
+    tri = vertices[faces]
+    n = topology.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)

@@ -1,0 +1,70 @@
+"""Registration figures on procedural parts, beside trimesh's nricp_amberg.
+
+Run: python benchmarks/bench_registration.py [--skip-baseline]
+Both methods start from the template placed in the part's OBB and are scored by the
+same quality report (symmetric Chamfer mean distance and Hausdorff on 10k samples per
+side, over the bounding-box diagonal; inverted triangles). Single thread.
+"""
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
+
+from acapkit import obb, procedural, registration  # noqa: E402
+from acapkit.template import get_template  # noqa: E402
+
+
+def amberg(vertices, faces):
+    """trimesh's optimal-step NICP from the same OBB start; returns (vertices, seconds)."""
+    t = get_template()
+    box = obb.fit_obb(vertices)
+    source = trimesh.Trimesh(box.place_template(t.vertices), t.faces, process=False)
+    target = trimesh.Trimesh(vertices, faces, process=False)
+    start = time.perf_counter()
+    result = trimesh.registration.nricp_amberg(source, target)
+    return np.asarray(result), time.perf_counter() - start, box
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--skip-baseline", action="store_true", help="only our registration")
+    args = parser.parse_args()
+    registration.register(*procedural.cylinder())  # build the template caches once
+    header = f"{'part':14s} {'ours s':>7s} {'chamfer':>9s} {'hausdorff':>9s} {'inv':>4s} {'min det':>8s}"
+    if not args.skip_baseline:
+        header += f" | {'amberg s':>8s} {'chamfer':>9s} {'inv':>5s} | {'time x':>6s} {'error x':>7s}"
+    print(header)
+    for name, build in procedural.PARTS.items():
+        v, f = build()
+        ours = registration.register(v, f)
+        r = ours.report
+        line = (f"{name:14s} {r['seconds']:7.2f} {r['chamfer_mean']:9.2e} {r['hausdorff']:9.2e} "
+                f"{r['inverted_triangles']:4d} {r['min_det']:8.3f}")  # fmt: skip
+        if not args.skip_baseline:
+            base_v, seconds, box = amberg(v, f)
+            b = registration.quality_report(base_v, v, f, box=box)
+            ratio = b["chamfer_mean"] / r["chamfer_mean"] if r["chamfer_mean"] > 1e-9 else float("nan")
+            line += (f" | {seconds:8.2f} {b['chamfer_mean']:9.2e} {b['inverted_triangles']:5d} | "
+                     f"{seconds / r['seconds']:6.1f} {ratio:7.1f}")  # fmt: skip
+        print(line, flush=True)
+    print("time x: baseline seconds / ours; error x: baseline chamfer / ours (higher is better for us;")
+    print("nan where ours is exact: the thin panel is a box, which the OBB start already fits)")
+    print(f"smooth genus-0 parts (the accuracy target): {', '.join(procedural.SMOOTH)}")
+
+    big = trimesh.creation.icosphere(subdivisions=8)
+    v = np.asarray(big.vertices) * [0.1, 0.5, 0.2]
+    t = time.perf_counter()
+    r = registration.register(v, np.asarray(big.faces)).report
+    print(f"1.3M-triangle ellipsoid: {time.perf_counter() - t:.1f} s in all (registration {r['seconds']:.1f} s), "
+          f"chamfer {r['chamfer_mean']:.2e}, inverted {r['inverted_triangles']}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
