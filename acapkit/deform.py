@@ -56,3 +56,83 @@ def taper(points, end_scale, axis=1):
             mid = p[:, k].mean()
             p[:, k] = mid + (p[:, k] - mid) * scale
     return p
+
+
+# -- pointwise shaping with an explicit frame ----------------------------------------------
+# The functions below take their frame from their arguments, not from the points, so any
+# tessellation of one box gives the same surface (SynChair's ``--remesh`` relies on it).
+
+
+def round_section(points, radius, axis=1, half_extents=None):
+    """Round a bar's long edges: map every rectangular cross-section onto the same
+    rectangle with its corners rounded to ``radius``.
+
+    The bar is centred on the ``axis`` line through the origin; its sections are
+    ``|p[u]| <= a, |p[v]| <= b`` with ``u < v`` the other two axes. Each point moves along
+    the ray from the axis line through it, by the ratio of the rounded outline's distance
+    to the rectangle's in that direction: points on the flat parts of the faces stay, a
+    point in a corner zone moves onto the arc, and points inside (the end caps) follow
+    concentric copies of the outline.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    radius : float
+      Corner radius, clipped to ``[0, min(a, b)]``: 0 keeps the box, ``min(a, b)`` gives a
+      stadium (a circle for a square section).
+    axis : int
+    half_extents : (2,) float, optional
+      ``(a, b)``; default: the largest ``|p[u]|`` and ``|p[v]|`` of the points.
+
+    Returns
+    -------
+    (n, 3) float
+    """
+    p = np.array(points, dtype=np.float64)
+    u, v = [k for k in range(3) if k != axis]
+    if half_extents is None:
+        half_extents = (np.abs(p[:, u]).max(), np.abs(p[:, v]).max())
+    a, b = (float(h) for h in half_extents)
+    r = min(max(float(radius), 0.0), a, b)
+    if r <= 0.0:
+        return p
+    x, z = np.abs(p[:, u]), np.abs(p[:, v])
+    level = np.maximum(x / a, z / b)  # 1 on the rectangle, concentric inside
+    inside = level > 1e-12
+    safe = np.where(inside, level, 1.0)
+    px, pz = x / safe, z / safe  # the ray's point on the rectangle
+    corner = inside & (px > a - r) & (pz > b - r)
+    norm = np.hypot(px, pz)
+    norm = np.where(norm > 0.0, norm, 1.0)
+    cx, cz = a - r, b - r
+    along = (px * cx + pz * cz) / norm
+    # distance along the ray to the arc centred at (cx, cz)
+    hit = along + np.sqrt(np.maximum(along * along - (cx * cx + cz * cz) + r * r, 0.0))
+    ratio = np.where(corner, hit / norm, 1.0)
+    p[:, u] *= ratio
+    p[:, v] *= ratio
+    return p
+
+
+def rounded_reach(half_extent, half_other, radius, offset):
+    """How far a rounded-rectangle section reaches along one of its axes.
+
+    The section of :func:`round_section`: half extent ``half_extent`` along the axis asked
+    about, ``half_other`` along the other, corners rounded to ``radius``. Returns the
+    distance from the centre to the outline along the first axis, at ``offset`` along
+    the other: ``half_extent`` on the flat part, less on the arc. Used to make a flat end
+    meet a rounded bar.
+
+    Parameters
+    ----------
+    half_extent, half_other, radius : float
+    offset : (n,) float   ``|offset| <= half_other``
+
+    Returns
+    -------
+    (n,) float
+    """
+    r = min(max(float(radius), 0.0), half_extent, half_other)
+    e = np.minimum(np.abs(np.asarray(offset, dtype=np.float64)), half_other)
+    into_arc = np.maximum(e - (half_other - r), 0.0)
+    return half_extent - r + np.sqrt(np.maximum(r * r - into_arc * into_arc, 0.0))

@@ -21,4 +21,4 @@ def main():
 
 
 # Register commands (each module attaches its commands to `main`).
-from acapkit.cli import geometry, register, tree  # noqa: E402,F401
+from acapkit.cli import geometry, register, synchair, tree  # noqa: E402,F401

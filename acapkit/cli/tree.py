@@ -2,11 +2,11 @@
 
 import json
 import sys
-import time
 
 import click
 
 from acapkit.cli import main
+from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
 from acapkit.partnet import read_shape
 from acapkit.parttree import CHECKS, MAX_CHILDREN, format_tree, tree_to_structurenet, validate_tree
@@ -98,7 +98,7 @@ def validate(paths, category, semantics_file, max_children, quiet):
     per shape).
     """
     semantics = _semantics(category, semantics_file)
-    progress = _Progress(len(paths), quiet)
+    progress = Progress(len(paths), quiet)
     counts = {check: 0 for check in ("unreadable",) + CHECKS}
     rejected = 0
     for path in paths:
@@ -157,28 +157,3 @@ def tree_distance_command(trees, quiet):
     click.echo(f"{sum(scores) / len(scores):.6f}")
     if failed:
         sys.exit(1)
-
-
-class _Progress:
-    """Count, rate and ETA on stderr (a terminal only), kept below the output lines."""
-
-    def __init__(self, total, quiet):
-        self.total, self.count, self.start = total, 0, time.monotonic()
-        self.live = not quiet and sys.stderr.isatty()
-
-    def echo(self, line):
-        if self.live:
-            click.echo("\r\033[K", nl=False, err=True)  # clear the status line first
-        click.echo(line)
-
-    def advance(self):
-        self.count += 1
-        if self.live:
-            elapsed = time.monotonic() - self.start
-            rate = self.count / elapsed if elapsed > 0 else 0.0
-            eta = (self.total - self.count) / rate if rate > 0 else 0.0
-            click.echo(f"\r\033[K{self.count}/{self.total}  {rate:.1f}/s  ETA {eta:.0f} s", nl=False, err=True)
-
-    def done(self):
-        if self.live:
-            click.echo("\r\033[K", nl=False, err=True)

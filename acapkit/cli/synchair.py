@@ -1,0 +1,127 @@
+"""``acapkit synchair``: generate the SynChair benchmark."""
+
+import os
+import sys
+import time
+
+import click
+
+from acapkit import synchair
+from acapkit.cli import main
+from acapkit.errors import InputError
+
+
+@main.command("synchair")
+@click.option("--out", "out_dir", required=True, help="Folder to write the shapes, the mesh pool and synchair.json to.")
+@click.option(
+    "--structures",
+    default=None,
+    help="Structures to generate: ids, ranges or names, comma separated (e.g. 0,5,10-13). Default: all 54.",
+)
+@click.option(
+    "--variations",
+    default=synchair.N_VARIATIONS,
+    show_default=True,
+    type=int,
+    help="Geometry variations per structure (geometry ids 0..N-1).",
+)
+@click.option("--limit", default=None, type=int, help="Write only the first N shapes (by structure, then geometry).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Seeds the geometry parameters and the split.")
+@click.option(
+    "--remesh",
+    is_flag=True,
+    help="Build every part on another tessellation (3458 vertices) instead of the template: the same "
+    "surfaces, for testing registration against the known answer.",
+)
+@click.option(
+    "--preview",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Also render a PNG grid: rows are structures, columns the first 8 variations.",
+)
+@click.option(
+    "--workers",
+    default=min(2, os.cpu_count() or 1),
+    show_default=True,
+    type=int,
+    help="Processes (the output does not depend on it).",
+)
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+def synchair_command(out_dir, structures, variations, limit, seed, remesh, preview, workers, quiet):
+    """Generate SynChair: 54 chair structures x N geometric variations, PartNet format.
+
+    Writes into OUT one folder per shape, `s{structure:02d}_g{geometry:04d}/` with
+    `result_after_merging.json` and `objs/` (each part the 5402-vertex template box
+    deformed: an exact ground-truth registration), the mesh pool `.meshes/` the OBJ files
+    are hard links to, and `synchair.json` (structures, parameters, per-shape ids and the
+    seeded 3:1 train/test split). The same arguments give byte-identical files. All
+    10,800 shapes take about a minute on 2 cores and 2.8 GB of disk; a preview of all 54
+    structures adds about half a minute.
+    """
+    try:
+        ids = None if structures is None else synchair.parse_structures(structures)
+        total = len(synchair.plan_shapes(ids, variations, limit))
+        progress = _Progress(total, quiet)
+        summary = synchair.generate(out_dir, ids, variations, limit, seed, remesh, workers, progress.update)
+        progress.done()
+        grid = None
+        if preview:
+            started = time.perf_counter()
+            shapes = synchair.plan_shapes(ids, variations, limit)
+            grid = synchair.render_preview(preview, shapes, seed, workers=workers)
+            grid += (time.perf_counter() - started,)
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from None
+    except OSError as exc:
+        where = exc.filename or out_dir
+        raise click.ClickException(f"{where}: cannot write ({exc.strerror or exc})") from None
+    if not quiet:
+        _print_summary(out_dir, summary, preview, grid)
+
+
+def _print_summary(out_dir, summary, preview, grid):
+    seconds = summary["seconds"]
+    rate = summary["shapes"] / seconds if seconds > 0 else 0.0
+    click.echo(
+        f"wrote {summary['shapes']} shapes ({summary['structures']} structures, {summary['geometries']} "
+        f"geometries) to {out_dir} in {seconds:.1f} s ({rate:.0f} shapes/s)"
+    )
+    linked = summary["objs"] - summary["copied"]
+    rows = [
+        ("train / test", f"{summary['train']} / {summary['test']}"),
+        ("unique meshes", f"{summary['meshes']} in {os.path.join(out_dir, synchair.POOL_DIR)}"),
+        ("part files", f"{summary['objs']} ({linked} hard links, {summary['copied']} copies)"),
+        ("bytes written", f"{summary['bytes'] / 1e6:.1f} MB"),
+        ("index", os.path.join(out_dir, synchair.INDEX_FILE)),
+    ]
+    if preview:
+        rows.append(("preview", f"{preview} ({grid[0]} rows x {grid[1]} columns, {grid[2]:.1f} s)"))
+    for name, value in rows:
+        click.echo(f"  {name:<15} {value}")
+
+
+class _Progress:
+    """Shapes written, rate and ETA on stderr: a live line on a terminal, otherwise a
+    line at every tenth of the run."""
+
+    def __init__(self, total, quiet):
+        self.total, self.start, self.quiet = total, time.monotonic(), quiet
+        self.live = sys.stderr.isatty()
+        self.next_tenth = 1
+
+    def update(self, done, total):
+        if self.quiet:
+            return
+        elapsed = time.monotonic() - self.start
+        rate = done / elapsed if elapsed > 0 else 0.0
+        eta = (total - done) / rate if rate > 0 else 0.0
+        line = f"{done}/{total} shapes  {rate:.0f}/s  ETA {eta:.0f} s"
+        if self.live:
+            click.echo(f"\r\033[K{line}", nl=False, err=True)
+        elif done * 10 >= self.next_tenth * total:
+            click.echo(line, err=True)
+            self.next_tenth = done * 10 // total + 1
+
+    def done(self):
+        if self.live and not self.quiet:
+            click.echo("\r\033[K", nl=False, err=True)
