@@ -198,6 +198,11 @@ class _Part:
         return surface_centroid(self.vertices, self.faces)
 
     @functools.cached_property
+    def longest_edge(self):
+        tri = self.vertices[self.faces]
+        return float(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max())
+
+    @functools.cached_property
     def reach(self):
         """Distance from the centroid to the farthest vertex (a bounding sphere)."""
         return float(np.linalg.norm(self.vertices - self.centroid, axis=1).max())
@@ -311,6 +316,16 @@ def sibling_relations(
 def _adjacent(a, b, limit):
     # Bounding spheres that stay apart by the limit cannot hold surfaces within it.
     if np.linalg.norm(a.centroid - b.centroid) - a.reach - b.reach >= limit:
+        return False
+    # The closest pair of surface points d bounds the surface distance D on both sides:
+    # D <= d, and D >= d - (longest edge of a) - (longest edge of b), since every surface
+    # point lies within its triangle's longest edge of a vertex. Only pairs between the
+    # bounds pay for the exact refinement.
+    reach = limit + a.longest_edge + b.longest_edge
+    d = b.surface_tree.query(a.surface_points, distance_upper_bound=reach)[0].min()  # inf beyond
+    if d < limit:
+        return True
+    if d - a.longest_edge - b.longest_edge >= limit:
         return False
     return _surface_distance(a, b) < limit
 
