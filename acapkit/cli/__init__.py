@@ -20,5 +20,8 @@ def main():
     """
 
 
-# Register commands (each module attaches its commands to `main`).
-from acapkit.cli import geometry, register, synchair, tree  # noqa: E402,F401
+# Register commands: each module attaches its commands to `main`. `preprocess` composes
+# every stage, so it lives in `pipelines`, the layer above acapkit: the command line is
+# where the layers meet.
+import pipelines.cli  # noqa: E402,F401
+from acapkit.cli import geometry, register, shards, synchair, tree  # noqa: E402,F401
