@@ -1,0 +1,88 @@
+"""`acapkit preprocess` (the command lives here, above acapkit, and joins its CLI)."""
+
+import click
+
+from acapkit.cli import main
+from acapkit.cli.progress import Progress
+from acapkit.errors import InputError
+from pipelines import executors
+from pipelines.preprocess import find_shapes, preprocess
+from pipelines.stages import Params
+
+
+@main.command(name="preprocess")
+@click.argument("input_dir", type=click.Path(file_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Folder for the shards.")
+@click.option("--workers", type=int, default=None, help="Local processes [default: all cores].")
+@click.option("--resume/--no-resume", default=True, show_default=True,
+              help="Reuse finished work from OUT/.cache (resuming is the default; --no-resume ignores it).")
+@click.option("--executor", type=click.Choice(executors.EXECUTORS), default="local", show_default=True)
+@click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask), e.g. tcp://host:8786.")
+@click.option("--category", default=None, help="Label set (Chair, Table, StorageFurniture, Lamp, SynChair) "
+              "[default: guessed from each shape's root].")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, quiet):
+    """Turn PartNet-format shape folders into HDF5 shards for training.
+
+    INPUT_DIR holds one folder per shape (result_after_merging.json or result.json plus
+    objs/), as PartNet and `acapkit synchair` write them. Stages per shape: read and fit
+    every node's OBB, filter (with reasons), register the template onto every leaf (a
+    leaf that already has the template's topology is taken as is), encode ACAP
+    features, detect relations. Writes OUT/shard-*.h5, OUT/manifest.json,
+    OUT/rejections.jsonl and OUT/summary.json.
+
+    Every shape's result is cached under a hash of its files and the parameters, so a run
+    stopped at any moment restarts where it was, and an unchanged re-run rewrites
+    byte-identical shards. About 1-2 s per registered part per core; template-topology
+    parts (SynChair) cost milliseconds.
+    """
+    if executor == "dask" and not scheduler:
+        raise click.UsageError("--executor dask needs --scheduler ADDRESS")
+    if not resume:
+        _drop_cache(out_dir)
+    try:
+        total = len(find_shapes(input_dir))
+        bar = Progress(total, quiet, label="shapes")
+        summary = preprocess(
+            input_dir, out_dir, Params(category=category), workers=workers, executor=executor,
+            scheduler=scheduler, progress=lambda outcome: bar.advance(),
+            log=None if quiet else (lambda line: bar.echo(line, err=True)),
+        )  # fmt: skip
+        bar.done()
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from None
+    except OSError as exc:
+        raise click.ClickException(f"{exc.filename or out_dir}: {exc.strerror}") from None
+    if not quiet:
+        _print_summary(summary, out_dir)
+    if summary["shapes_written"] == 0:
+        raise click.ClickException(f"{input_dir}: no shape was accepted (see {out_dir}/rejections.jsonl)")
+
+
+def _drop_cache(out_dir):
+    import os
+    import shutil
+
+    from pipelines.preprocess import CACHE_DIR
+
+    shutil.rmtree(os.path.join(out_dir, CACHE_DIR), ignore_errors=True)
+
+
+def _print_summary(s, out_dir):
+    rows = [
+        ("shapes in", s["shapes_in"]),
+        ("written", f"{s['shapes_written']} ({s['parts_written']} parts, {s['shards']} shards)"),
+        ("from cache", s["shapes_from_cache"]),
+    ]
+    rows += [(f"rejected: {k}", v) for k, v in s["shapes_rejected"].items()]
+    rows.append(("parts registered", f"{s['parts_registered']} (+{s['parts_template_topology']} template topology)"))
+    if s["registration_chamfer_percentiles"]:
+        p = s["registration_chamfer_percentiles"]
+        rows.append(("chamfer / diag", f"p50 {p['p50']:.2e}  p90 {p['p90']:.2e}  max {p['p100']:.2e}"))
+    rows.append(("inverted triangles", s["inverted_triangles"]))
+    rows += [(f"time: {k}", f"{v:.1f} s") for k, v in s["stage_seconds"].items()]
+    rows += [("time: write shards", f"{s['write_seconds']:.1f} s"), ("wall time", f"{s['wall_seconds']:.1f} s")]
+    width = max(len(k) for k, _ in rows)
+    click.echo(f"preprocess -> {out_dir}")
+    for key, value in rows:
+        click.echo(f"  {key:<{width}}  {value}")

@@ -1,0 +1,65 @@
+"""Where the per-shape work runs: this machine's processes or a Dask cluster.
+
+Both executors call ``fn(item)`` for every item and hand each result to ``on_result`` as
+it arrives (in completion order); an exception inside ``fn`` becomes a result made by
+``on_error(item, exc)``, so one bad shape never stops the batch.
+"""
+
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+
+EXECUTORS = ("local", "dask")
+
+
+def default_workers():
+    """All cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def run_local(fn, items, on_result, on_error, workers=None):
+    """Run on a local process pool (``workers=1``: in this process, no pool)."""
+    workers = workers or default_workers()
+    if workers == 1 or len(items) <= 1:
+        for item in items:
+            on_result(_call(fn, item, on_error))
+        return
+    with ProcessPoolExecutor(max_workers=min(workers, len(items))) as pool:
+        futures = {pool.submit(fn, item): item for item in items}
+        for future in as_completed(futures):
+            try:
+                result = future.result()
+            except Exception as exc:  # the worker died or fn raised: one result per item regardless
+                result = on_error(futures[future], exc)
+            on_result(result)
+
+
+def run_dask(fn, items, on_result, on_error, scheduler):
+    """Run on a Dask distributed cluster at ``scheduler`` (an address, or a Client)."""
+    try:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise RuntimeError("the dask executor needs 'distributed': pip install 'acapkit[dask]'") from None
+    client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+    try:
+        futures = client.map(fn, items, pure=False)
+        index = {future.key: item for future, item in zip(futures, items)}
+        for future in dask_completed(futures):
+            try:
+                result = future.result()
+            except Exception as exc:
+                result = on_error(index[future.key], exc)
+            on_result(result)
+    finally:
+        if client is not scheduler:
+            client.close()
+
+
+def _call(fn, item, on_error):
+    try:
+        return fn(item)
+    except Exception as exc:
+        return on_error(item, exc)

@@ -1,0 +1,196 @@
+"""`acapkit preprocess`: PartNet-format folders -> HDF5 shards + manifest.
+
+Every shape runs :func:`pipelines.stages.process_shape` on an executor; accepted shapes
+are written into shards (:class:`acapkit.shards.ShardWriter`) from the stage cache, in
+shape-id order, so the output depends only on the inputs and parameters; rejections go
+to ``rejections.jsonl`` with their reasons; ``summary.json`` holds the run's figures.
+"""
+
+import dataclasses
+import functools
+import json
+import os
+import time
+from collections import Counter
+
+import numpy as np
+
+from acapkit import shards
+from acapkit.errors import InputError
+from acapkit.fileio import read_json, write_atomic
+from acapkit.partnet import find_result_file
+from acapkit.template import get_template
+from pipelines import executors
+from pipelines.cache import content_key
+from pipelines.stages import STAGES, Params, load_record, process_shape
+
+CACHE_DIR = ".cache"
+
+
+def find_shapes(input_dir):
+    """Shape folders under ``input_dir`` (sorted), or ``[input_dir]`` if it is one."""
+    input_dir = os.fspath(input_dir)
+    if not os.path.isdir(input_dir):
+        raise InputError(input_dir, "no such folder")
+    if find_result_file(input_dir) is not None:
+        return [input_dir]
+    names = sorted(n for n in os.listdir(input_dir) if not n.startswith("."))
+    folders = [os.path.join(input_dir, n) for n in names if os.path.isdir(os.path.join(input_dir, n))]
+    shapes = [f for f in folders if find_result_file(f) is not None]
+    if not shapes:
+        raise InputError(input_dir, "no shape folders (a folder with result_after_merging.json or result.json)")
+    return shapes
+
+
+def synchair_index(input_dir):
+    """``{shape_id: entry}`` from SynChair's ``synchair.json`` in ``input_dir``, or {}."""
+    path = os.path.join(input_dir, "synchair.json")
+    if not os.path.isfile(path):
+        return {}
+    return {e["id"]: e for e in read_json(path).get("shapes", []) if isinstance(e, dict) and "id" in e}
+
+
+def splits_for(shape_ids, given=None, seed=0):
+    """Train/test split per shape id.
+
+    ``given`` (SynChair's own split) wins; otherwise a seeded hash of each id puts it in
+    train (3 in 4) or test, independently of which other shapes are present.
+    """
+    given = given or {}
+    return {
+        shape_id: given.get(shape_id)
+        or ("test" if int(content_key(str(seed), shape_id)[:8], 16) % 4 == 0 else "train")
+        for shape_id in shape_ids
+    }
+
+
+def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", scheduler=None,
+               progress=None, log=None):  # fmt: skip
+    """Preprocess every shape folder under ``input_dir`` into shards in ``out_dir``.
+
+    Parameters
+    ----------
+    params : Params, optional    stage parameters (default: :class:`Params` defaults)
+    workers : int or None          local processes (default: all cores)
+    executor : "local" or "dask"
+    scheduler : str or Client       the Dask scheduler, for ``executor="dask"``
+    progress : callable(outcome)    called once per shape as it finishes
+    log : callable(str)             one line per rejection
+
+    Returns
+    -------
+    dict   the run summary (also written to ``out_dir/summary.json``)
+    """
+    params = Params() if params is None else params
+    start = time.perf_counter()
+    folders = find_shapes(input_dir)
+    synchair = synchair_index(input_dir)
+    if synchair and params.category is None:  # its root is "chair", which would guess Chair
+        params = dataclasses.replace(params, category="SynChair")
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        probe = os.path.join(out_dir, f".write-test.{os.getpid()}")
+        with open(probe, "w") as fh:
+            fh.write("ok")
+        os.remove(probe)
+    except OSError as exc:
+        raise InputError(out_dir, f"cannot write the output folder ({exc.strerror})") from None
+    cache_root = os.path.join(out_dir, CACHE_DIR)
+    work = functools.partial(process_shape, params=params, cache_root=cache_root)
+    outcomes = []
+
+    def collect(outcome):
+        outcomes.append(outcome)
+        if log and outcome["status"] != "ok":
+            first = outcome["rejections"][0]
+            log(f"rejected {outcome['shape_id']}: {first['check']}: {first['node']}: {first['reason']}")
+        if progress:
+            progress(outcome)
+
+    def crashed(folder, exc):
+        shape_id = os.path.basename(os.path.normpath(folder))
+        reason = f"{type(exc).__name__}: {exc}"
+        return {"shape_id": shape_id, "status": "rejected", "key": None, "parts": 0, "timings": {},
+                "rejections": [{"check": "error", "node": shape_id, "reason": reason}],
+                "registration": [], "category": None, "cached": False}  # fmt: skip
+
+    if executor == "local":
+        executors.run_local(work, folders, collect, crashed, workers)
+    elif executor == "dask":
+        executors.run_dask(work, folders, collect, crashed, scheduler)
+    else:
+        raise ValueError(f"unknown executor {executor!r} (one of {executors.EXECUTORS})")
+    outcomes.sort(key=lambda o: o["shape_id"])
+    accepted = [o for o in outcomes if o["status"] == "ok"]
+
+    rejections = [{"shape_id": o["shape_id"], **r} for o in outcomes if o["status"] != "ok" for r in o["rejections"]]
+    text = "".join(json.dumps(r, sort_keys=True) + "\n" for r in rejections)
+    write_atomic(os.path.join(out_dir, "rejections.jsonl"), lambda fh: fh.write(text))
+
+    write_start = time.perf_counter()
+    manifest = None
+    if accepted:
+        category = params.category or Counter(o["category"] for o in accepted).most_common(1)[0][0]
+        writer = shards.ShardWriter(
+            out_dir,
+            category=category,
+            semantics=category,
+            template_sha256=get_template().sha256,
+            stage_params=params.to_json(),
+        )
+        for outcome in accepted:
+            writer.add(_record(cache_root, outcome, synchair.get(outcome["shape_id"], {})))
+        given = {sid: entry.get("split") for sid, entry in synchair.items()}
+        manifest = writer.close(splits_for([o["shape_id"] for o in accepted], given))
+    write_seconds = time.perf_counter() - write_start
+
+    summary = _summary(outcomes, rejections, time.perf_counter() - start, write_seconds)
+    summary["shards"] = 0 if manifest is None else len(manifest.get("shards", []))
+    write_atomic(os.path.join(out_dir, "summary.json"), lambda fh: json.dump(summary, fh, indent=1, sort_keys=True))
+    return summary
+
+
+def _record(cache_root, outcome, synchair_entry):
+    arrays, meta = load_record(cache_root, outcome["key"])
+    return shards.ShapeRecord(
+        shape_id=outcome["shape_id"],
+        tree=meta["tree"],
+        boxes=arrays["boxes"],
+        leaf_nodes=arrays["leaf_nodes"],
+        labels=meta["labels"],
+        semantic_ids=arrays["semantic_ids"],
+        features=arrays["features"],
+        centers=arrays["centers"],
+        vertices=arrays["vertices"],
+        registration=meta["reports"],
+        meta={k: synchair_entry[k] for k in ("structure", "geometry") if k in synchair_entry},
+    )
+
+
+def _summary(outcomes, rejections, wall, write_seconds):
+    reasons = Counter(r["check"] for r in rejections)
+    shapes_rejected = Counter(o["rejections"][0]["check"] for o in outcomes if o["status"] != "ok")
+    registered = [r for o in outcomes for r in o["registration"] if r.get("method") == "registration"]
+    chamfer = np.array([r["chamfer_mean"] for r in registered]) if registered else np.zeros(0)
+    stage_seconds = {s: round(sum(o["timings"].get(s, 0.0) for o in outcomes), 3) for s in STAGES}
+    computed = sum(1 for o in outcomes if not o.get("cached"))
+    return {
+        "shapes_in": len(outcomes),
+        "shapes_written": sum(1 for o in outcomes if o["status"] == "ok"),
+        "shapes_rejected": dict(sorted(shapes_rejected.items())),
+        "rejection_reasons": dict(sorted(reasons.items())),
+        "shapes_computed": computed,
+        "shapes_from_cache": len(outcomes) - computed,
+        "parts_written": sum(o["parts"] for o in outcomes if o["status"] == "ok"),
+        "parts_registered": len(registered),
+        "parts_template_topology": sum(
+            1 for o in outcomes for r in o["registration"] if r.get("method") == "template topology"
+        ),
+        "registration_chamfer_percentiles": {
+            f"p{q}": float(np.percentile(chamfer, q)) for q in (50, 90, 99, 100)
+        } if len(chamfer) else {},
+        "inverted_triangles": int(sum(r.get("inverted_triangles") or 0 for o in outcomes for r in o["registration"])),
+        "stage_seconds": stage_seconds,
+        "write_seconds": round(write_seconds, 3),
+        "wall_seconds": round(wall, 3),
+    }

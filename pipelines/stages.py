@@ -1,0 +1,203 @@
+"""The per-shape stages of preprocessing, composed from acapkit (no geometry here).
+
+ingest -> validate/filter -> OBB for all nodes -> register every leaf -> ACAP encode ->
+relations. :func:`process_shape` runs them for one PartNet-format folder in a worker
+process and caches its result under a hash of the folder's bytes and the parameters, so
+a finished shape is never redone and a killed run resumes where it stopped.
+"""
+
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from acapkit import acap, registration
+from acapkit.errors import InputError
+from acapkit.partnet import read_partnet
+from acapkit.parttree import MAX_CHILDREN, tree_to_structurenet, validate_tree
+from acapkit.relations import detect_relations
+from acapkit.template import get_template
+from pipelines.cache import StageCache, content_key, folder_key
+
+#: Bumped whenever a stage changes what it computes: old cache entries then miss.
+PIPELINE_VERSION = "1"
+
+STAGES = ("ingest", "validate", "register", "encode", "relations")
+
+
+@dataclass(frozen=True)
+class Params:
+    """Everything a shape's result depends on besides its files (part of cache keys).
+
+    Attributes
+    ----------
+    category : str or None      label set to use (None: guessed from each root's name)
+    max_children : int          parents with more children are filtered out
+    registration : dict         :class:`acapkit.registration.Options` fields to override
+    relation_samples : int      surface samples per part for relation detection
+    """
+
+    category: str = None
+    max_children: int = MAX_CHILDREN
+    registration: dict = field(default_factory=dict)
+    relation_samples: int = 2048
+
+    def to_json(self):
+        return {"pipeline_version": PIPELINE_VERSION, **asdict(self)}
+
+
+def process_shape(folder, params, cache_root):
+    """Run every stage on one shape folder; cached.
+
+    Returns
+    -------
+    dict
+      ``shape_id``, ``status`` ("ok" or "rejected"), ``key`` (the cache key of the
+      record, for :func:`load_record`), ``rejections`` (list of ``{check, node,
+      reason}``), ``timings`` (seconds per stage), ``parts``, ``category``,
+      ``registration`` (per leaf: method, chamfer_mean, hausdorff, inverted_triangles),
+      ``cached`` (True when nothing had to be computed).
+    """
+    shape_id = os.path.basename(os.path.normpath(folder))
+    shapes = StageCache(cache_root, "shapes")
+    try:
+        key = folder_key(folder, params.to_json())
+    except OSError as exc:
+        return _rejected(shape_id, None, "unreadable", shape_id, f"cannot read the folder ({exc.strerror})", {})
+    hit = shapes.get(key)
+    if hit is not None:
+        return {**hit[1]["outcome"], "cached": True}
+    outcome = _compute(folder, shape_id, key, params, cache_root, shapes)
+    return {**outcome, "cached": False}
+
+
+def load_record(cache_root, key):
+    """The arrays and metadata :func:`process_shape` stored for an accepted shape."""
+    hit = StageCache(cache_root, "shapes").get(key)
+    if hit is None:
+        raise InputError(key, "no cached record (was the cache deleted during the run?)")
+    return hit
+
+
+def _compute(folder, shape_id, key, params, cache_root, shapes):
+    timings = {}
+    clock = time.perf_counter()
+    try:
+        tree = read_partnet(folder, params.category)  # ingest + OBB of every node
+    except InputError as exc:
+        return _store(shapes, key, _rejected(shape_id, key, "unreadable", shape_id, exc.reason, timings))
+    timings["ingest"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    problems = validate_tree(tree, max_children=params.max_children)
+    timings["validate"] = time.perf_counter() - clock
+    if problems:
+        outcome = _rejected(shape_id, key, problems[0].check, problems[0].node, problems[0].reason, timings)
+        outcome["rejections"] = [{"check": p.check, "node": p.node, "reason": p.reason} for p in problems]
+        return _store(shapes, key, outcome)
+
+    nodes = tree.nodes()
+    leaves = [i for i, node in enumerate(nodes) if node.is_leaf]
+    clock = time.perf_counter()
+    leaf_cache = StageCache(cache_root, "register")
+    registered, reports = [], []
+    for i in leaves:
+        vertices, report = register_leaf(nodes[i].mesh, params, leaf_cache, source=f"{shape_id}: {nodes[i].name}")
+        registered.append(vertices)
+        reports.append(report)
+    timings["register"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    template = get_template()
+    features = np.stack([acap.encode(template.vertices, template.faces, v) for v in registered])
+    timings["encode"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    detect_relations(tree, samples=params.relation_samples)
+    timings["relations"] = time.perf_counter() - clock
+
+    vertices = np.stack(registered)
+    arrays = {
+        "features": features,
+        "centers": vertices.mean(axis=1),
+        "vertices": vertices,
+        "boxes": np.stack([node.box for node in nodes]),
+        "leaf_nodes": np.asarray(leaves, dtype=np.int64),
+        "semantic_ids": np.asarray([nodes[i].semantic_id for i in leaves], dtype=np.int64),
+    }
+    outcome = {
+        "shape_id": shape_id,
+        "status": "ok",
+        "key": key,
+        "rejections": [],
+        "timings": timings,
+        "parts": len(leaves),
+        "category": tree.semantics.category if tree.semantics else None,
+        "registration": [_summary(r) for r in reports],
+    }
+    meta = {
+        "outcome": outcome,
+        "tree": tree_to_structurenet(tree),
+        "labels": [nodes[i].full_label for i in leaves],
+        "reports": reports,
+    }
+    shapes.put(key, arrays, meta)
+    return outcome
+
+
+def register_leaf(mesh, params, cache, source="part"):
+    """Registered template vertices ``(5402, 3)`` and the report for one leaf mesh.
+
+    A mesh that already has the template's topology (its vertex count and faces; SynChair
+    builds its parts that way) is taken as registered. Otherwise
+    :func:`acapkit.registration.register` runs, cached by the mesh's bytes.
+    """
+    template = get_template()
+    vertices, faces = mesh
+    if len(vertices) == template.n_vertices and np.array_equal(faces, template.faces):
+        report = {
+            "method": "template topology",
+            "chamfer_mean": 0.0,
+            "hausdorff": 0.0,
+            "inverted_triangles": registration.count_inverted(vertices),
+        }
+        return np.asarray(vertices, dtype=np.float64), report
+    options = registration.Options(**params.registration)
+    key = content_key(
+        np.ascontiguousarray(vertices, dtype=np.float64).tobytes(),
+        np.ascontiguousarray(faces, dtype=np.int64).tobytes(),
+        repr(options),
+        PIPELINE_VERSION,
+    )
+    hit = cache.get(key)
+    if hit is not None:
+        return hit[0]["vertices"], hit[1]
+    result = registration.register(vertices, faces, options, source=source)
+    report = {"method": "registration", **result.report, "box": result.box.to_structurenet().tolist()}
+    cache.put(key, {"vertices": result.vertices}, report)
+    return result.vertices, report
+
+
+def _summary(report):
+    return {k: report.get(k) for k in ("method", "chamfer_mean", "hausdorff", "inverted_triangles")}
+
+
+def _rejected(shape_id, key, check, node, reason, timings):
+    return {
+        "shape_id": shape_id,
+        "status": "rejected",
+        "key": key,
+        "rejections": [{"check": check, "node": node, "reason": reason}],
+        "timings": timings,
+        "parts": 0,
+        "category": None,
+        "registration": [],
+    }
+
+
+def _store(shapes, key, outcome):
+    """Cache a rejection too: an unchanged bad shape is not re-read on resume."""
+    if key is not None:
+        shapes.put(key, {}, {"outcome": outcome})
+    return outcome

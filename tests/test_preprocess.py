@@ -1,0 +1,135 @@
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from partnet_shapes import write_chair
+
+from acapkit import acap, shards
+from acapkit.cli import main
+from acapkit.template import get_template
+from pipelines import preprocess as pp
+from pipelines.stages import Params, process_shape
+
+T = get_template()
+FAST = Params(registration={"report_samples": 2000, "samples": 8000}, relation_samples=512)
+
+
+def template_chair(folder, bend=0.0):
+    """A PartNet chair whose leaf OBJs have the template's topology (as SynChair's)."""
+    from acapkit import deform, meshio
+    from acapkit.obb import Box
+
+    write_chair(folder)
+    hierarchy = json.load(open(os.path.join(folder, "result_after_merging.json")))
+    boxes = {
+        "new-3": ((0.0, 0.75, -0.225), (0.5, 0.6, 0.05)),
+        "new-6": ((0.0, 0.425, 0.125), (0.5, 0.05, 0.25)),
+        "new-7": ((0.0, 0.425, -0.125), (0.5, 0.05, 0.25)),
+    }
+    for k, c in enumerate([(0.2, 0.2, 0.2), (-0.2, 0.2, 0.2), (-0.2, 0.2, -0.2), (0.2, 0.2, -0.2)]):
+        boxes[f"new-{10 + k}"] = (c, (0.05, 0.4, 0.05))
+    for name, (center, size) in boxes.items():
+        v = Box(np.array(center), np.array(size), np.eye(3)).place_template(T.vertices)
+        if bend:
+            v = deform.bend(v, bend, axis=1, toward=2)
+        meshio.save_obj(os.path.join(folder, "objs", f"{name}.obj"), v, T.faces)
+    return hierarchy
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("input")
+    template_chair(str(root / "chair_a"))
+    template_chair(str(root / "chair_b"), bend=0.2)
+    write_chair(str(root / "chair_boxes"))  # 12-triangle boxes: registration runs
+    bad = root / "broken"
+    bad.mkdir()
+    (bad / "result_after_merging.json").write_text("[{not json")
+    return root
+
+
+@pytest.fixture(scope="module")
+def run(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("shards")
+    summary = pp.preprocess(str(dataset), str(out), FAST, workers=2)
+    return out, summary
+
+
+def test_preprocess_writes_shards_and_reports_rejections(run):
+    out, summary = run
+    assert summary["shapes_in"] == 4 and summary["shapes_written"] == 3
+    assert summary["shapes_rejected"] == {"unreadable": 1}
+    # the seat leaf is two OBJ files: their union is no longer template topology
+    assert summary["parts_template_topology"] == 10 and summary["parts_registered"] == 8
+    rejections = [json.loads(line) for line in open(out / "rejections.jsonl")]
+    assert rejections[0]["shape_id"] == "broken" and "malformed JSON" in rejections[0]["reason"]
+    ds = shards.open_shards(str(out))
+    assert sorted(ds.ids) == ["chair_a", "chair_b", "chair_boxes"]
+    rec = ds.get("chair_a")
+    assert rec.features.shape == (6, 5402, 9) and len(rec.labels) == 6
+    assert "chair/chair_base/regular_leg_base/leg" in rec.labels
+    # template-topology parts were taken as registered: decode gives them back
+    decoded = acap.decode(rec.features.astype(np.float64), center=rec.centers)
+    assert np.abs(decoded - rec.vertices).max() < 3e-3  # ACAP of boxes scaled unevenly: not exact
+    # relations were detected: the four legs are symmetric, the base touches the seat
+    base = rec.tree["children"][2]["children"][0]
+    assert {e["type"] for e in base["edges"]} >= {"REF_SYM"}
+
+
+def test_rerun_reuses_the_cache_and_is_byte_identical(dataset, run):
+    out, _ = run
+    before = {n: open(out / n, "rb").read() for n in os.listdir(out) if n.endswith(".h5")}
+    summary = pp.preprocess(str(dataset), str(out), FAST, workers=1)
+    assert summary["shapes_computed"] == 0 and summary["shapes_from_cache"] == 4
+    after = {n: open(out / n, "rb").read() for n in os.listdir(out) if n.endswith(".h5")}
+    assert before == after and before
+
+
+def test_a_half_finished_run_resumes(dataset, tmp_path):
+    # finish one shape by hand (as a killed run would have), then run everything
+    out = tmp_path / "out"
+    cache = out / pp.CACHE_DIR
+    first = process_shape(str(dataset / "chair_a"), FAST, str(cache))
+    assert first["status"] == "ok" and not first["cached"]
+    summary = pp.preprocess(str(dataset), str(out), FAST, workers=1)
+    assert summary["shapes_from_cache"] == 1 and summary["shapes_written"] == 3
+
+
+def test_changing_an_input_recomputes_only_that_shape(dataset, tmp_path):
+    root = tmp_path / "in"
+    shutil.copytree(dataset, root)
+    out = tmp_path / "out"
+    pp.preprocess(str(root), str(out), FAST, workers=1)
+    with open(root / "chair_a" / "objs" / "new-3.obj", "a") as fh:
+        fh.write("\n# edited\n")
+    summary = pp.preprocess(str(root), str(out), FAST, workers=1)
+    assert summary["shapes_computed"] == 1
+
+
+def test_cli_preprocess_and_bad_output(dataset, tmp_path):
+    out = tmp_path / "cli"
+    result = CliRunner().invoke(main, ["preprocess", str(dataset), "--out", str(out), "--workers", "1", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert (out / "manifest.json").exists() and result.output == ""
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    result = CliRunner().invoke(main, ["preprocess", str(dataset), "--out", str(blocked / "x")])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    result = CliRunner().invoke(main, ["preprocess", str(tmp_path / "nothing"), "--out", str(out)])
+    assert result.exit_code == 1 and "no such folder" in result.output
+
+
+def test_dask_executor_gives_the_same_shards(dataset, run, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    out, _ = run
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with distributed.Client(cluster) as client:
+            summary = pp.preprocess(str(dataset), str(tmp_path / "dask"), FAST, executor="dask", scheduler=client)
+    assert summary["shapes_written"] == 3
+    mine = shards.open_shards(str(tmp_path / "dask"))
+    theirs = shards.open_shards(str(out))
+    for shape_id in theirs.ids:
+        assert np.array_equal(mine.get(shape_id).features, theirs.get(shape_id).features)
