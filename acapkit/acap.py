@@ -279,7 +279,9 @@ def consistent_log(axis, theta, edges, max_sweeps=200):
     Parameters and returns as :func:`greedy_log`.
     """
     best, best_roughness = None, np.inf
-    for start in (greedy_log(axis, theta, edges), axis * theta[:, None]):
+    greedy, principal = greedy_log(axis, theta, edges), axis * theta[:, None]
+    starts = (greedy,) if np.array_equal(greedy, principal) else (greedy, principal)
+    for start in starts:  # (parts that rotate less than pi everywhere have one start)
         omega = refine_log(axis, theta, edges, start, max_sweeps)
         r = roughness(omega, edges)
         if r < best_roughness - 1e-9:
