@@ -86,3 +86,29 @@ def _print_summary(s, out_dir):
     click.echo(f"preprocess -> {out_dir}")
     for key, value in rows:
         click.echo(f"  {key:<{width}}  {value}")
+
+
+@main.command()
+@click.option("--out", "out_dir", default="demo", show_default=True, type=click.Path(file_okay=False),
+              help="Folder for everything the demo makes.")
+@click.option("--workers", type=int, default=2, show_default=True, help="Processes for SynChair and preprocessing.")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+def demo(out_dir, workers, quiet):
+    """Run the main job end to end on a small built-in default (about a minute).
+
+    1. the geometry core on a demo part (a curved chair leg on the template): OBB, ACAP
+       encode and decode, OUT/part/demo.png;
+    2. six SynChair shapes (one per chosen structure), OUT/synchair/ and a preview
+       OUT/synchair.png;
+    3. `acapkit preprocess` of them into OUT/shards/;
+    4. one shape decoded back from its shards: OUT/decoded/ (part meshes coloured by
+       label, the merged shape, a PNG).
+    """
+    from pipelines.quickstart import run_quickstart
+
+    try:
+        run_quickstart(out_dir, workers=workers, log=(lambda line: None) if quiet else click.echo)
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from None
+    except OSError as exc:
+        raise click.ClickException(f"{exc.filename or out_dir}: cannot write ({exc.strerror})") from None

@@ -85,14 +85,14 @@ def test_bad_inputs_give_one_line_and_exit_1(tmp_path):
         assert len(lines) == 1 and message in lines[0], result.output
 
 
-def test_demo_writes_its_files(tmp_path):
-    result = run("demo", "--out", tmp_path / "demo")
-    assert result.exit_code == 0, result.output
+def test_demo_part_writes_its_files(tmp_path):
+    from acapkit.demo import run_demo
+
+    summary = run_demo(str(tmp_path / "part"))
     for name in ("template.obj", "part.obj", "decoded.obj", "features.npy", "box.json", "demo.png", "summary.json"):
-        assert (tmp_path / "demo" / name).stat().st_size > 0
-    summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
+        assert (tmp_path / "part" / name).stat().st_size > 0
     assert summary["decode_error_over_diagonal"]["max"] < 2e-3
-    assert run("demo", "--out", tmp_path / "d2", "--quiet").output == ""
+    assert json.loads((tmp_path / "part" / "summary.json").read_text()) == json.loads(json.dumps(summary))
 
 
 def test_dsgnet_info_checks_the_torch_decode():

@@ -1,4 +1,4 @@
-"""Geometry-core commands: template, obb, encode, decode, demo."""
+"""Geometry-core commands: template, obb, encode, decode."""
 
 import json
 import os
@@ -135,32 +135,6 @@ def decode(features, reference, output, center, quiet):
     except OSError as exc:
         raise fail(f"{output}: cannot write ({exc.strerror})") from None
     say(quiet, f"wrote {output}: {len(vertices)} vertices")
-
-
-@main.command()
-@click.option("--out", "out_dir", default="demo", show_default=True, type=click.Path(file_okay=False),
-              help="Folder for the demo's files.")
-@quiet_option
-def demo(out_dir, quiet):
-    """Run the quick-start job on a built-in part and write files and a picture.
-
-    Builds a curved chair leg on the template, fits its OBB, encodes it as ACAP
-    features, decodes them back and renders demo.png. A few seconds.
-    """
-    from acapkit.demo import run_demo
-
-    try:
-        summary = run_demo(out_dir)
-    except OSError as exc:
-        raise fail(f"{out_dir}: cannot write ({exc.strerror})") from None
-    if not quiet:
-        err = summary["decode_error_over_diagonal"]
-        click.echo(f"demo part: {summary['vertices']} vertices, max rotation {summary['max_rotation_rad']:.2f} rad")
-        click.echo(f"  OBB      {summary['obb_s'] * 1e3:7.1f} ms   box {np.round(summary['box'][:6], 3).tolist()}")
-        click.echo(f"  encode   {summary['encode_s'] * 1e3:7.1f} ms   (first call builds the template caches)")
-        click.echo(f"  decode   {summary['decode_s'] * 1e3:7.1f} ms   error / diagonal: max {err['max']:.2e}, "
-                   f"mean {err['mean']:.2e}")  # fmt: skip
-        click.echo(f"wrote {os.path.join(out_dir, 'demo.png')} and the meshes, features and summary.json")
 
 
 def _name_input(exc, names):
