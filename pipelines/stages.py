@@ -21,7 +21,7 @@ from acapkit.template import get_template
 from pipelines.cache import StageCache, content_key, folder_key
 
 #: Bumped whenever a stage changes what it computes: old cache entries then miss.
-PIPELINE_VERSION = "1"
+PIPELINE_VERSION = "2"
 
 STAGES = ("ingest", "validate", "register", "encode", "relations")
 
@@ -174,7 +174,9 @@ def register_leaf(mesh, params, cache, source="part"):
     if hit is not None:
         return hit[0]["vertices"], hit[1]
     result = registration.register(vertices, faces, options, source=source)
-    report = {"method": "registration", **result.report, "box": result.box.to_structurenet().tolist()}
+    # timings stay out of the stored report: shards must not depend on the machine's load
+    kept = {k: v for k, v in result.report.items() if k not in ("seconds", "report_seconds")}
+    report = {"method": "registration", **kept, "box": result.box.to_structurenet().tolist()}
     cache.put(key, {"vertices": result.vertices}, report)
     return result.vertices, report
 

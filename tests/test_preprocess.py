@@ -133,3 +133,32 @@ def test_dask_executor_gives_the_same_shards(dataset, run, tmp_path):
     theirs = shards.open_shards(str(out))
     for shape_id in theirs.ids:
         assert np.array_equal(mine.get(shape_id).features, theirs.get(shape_id).features)
+
+
+def test_kill_minus_9_midway_then_resume_gives_the_same_shards(dataset, run, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "killed"
+    script = (
+        "import sys; from pipelines.preprocess import preprocess; from pipelines.stages import Params; "
+        f"preprocess(sys.argv[1], sys.argv[2], Params(**{FAST.__dict__!r}), workers=1)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script, str(dataset), str(out)], start_new_session=True)
+    shapes_dir = out / pp.CACHE_DIR / "shapes"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:  # wait until some shape is finished
+        if shapes_dir.exists() and any(p.suffix == ".json" for p in shapes_dir.rglob("*")):
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "manifest.json").exists()  # killed before the shards were written
+    summary = pp.preprocess(str(dataset), str(out), FAST, workers=1)
+    assert summary["shapes_from_cache"] >= 1 and summary["shapes_written"] == 3
+    reference, _ = run
+    for name in os.listdir(reference):
+        if name.endswith(".h5"):
+            assert (out / name).read_bytes() == (reference / name).read_bytes()
