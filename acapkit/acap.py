@@ -92,7 +92,7 @@ class ACAPReference:
         moment = (self.gather @ np.einsum("e,ei,ej->eij", weight, e, e).reshape(n_dir, 9)).reshape(n, 3, 3)
         moment += np.einsum("ni,nj->nij", self.normal_rows, self.normal_rows)
         self.moment_inv = np.linalg.inv(moment)
-        self._encode_operator = _one_ring_operator(self.src, self.dst, weight[:, None] * e, n).T.tocsr()
+        self.encode_operator = one_ring_operator(self.src, self.dst, weight[:, None] * e, n).T.tocsr()
 
     def _normal_rows(self, vertices):
         """Vertex normals scaled by 0.3 x the mean one-ring edge length, ``(n, 3)``."""
@@ -113,7 +113,7 @@ class ACAPReference:
         the first sum is linear in the deformed positions, a precomputed sparse map.
         """
         n = len(self.vertices)
-        cross = (self._encode_operator @ deformed.reshape(-1)).reshape(n, 3, 3)
+        cross = (self.encode_operator @ deformed.reshape(-1)).reshape(n, 3, 3)
         cross += np.einsum("ni,nj->nij", self._normal_rows(deformed), self.normal_rows)
         return cross @ self.moment_inv
 
@@ -124,11 +124,11 @@ class ACAPReference:
         return topology.laplacian(self.edges, self.cot, len(self.vertices))
 
     @functools.cached_property
-    def _rhs_operator(self):
+    def rhs_operator(self):
         """Sparse ``(3n, 9n)`` map of stacked gradients ``T`` to the right-hand sides ``b``."""
         e = self.vertices[self.src] - self.vertices[self.dst]
         half_cot = 0.5 * np.concatenate([self.cot, self.cot])
-        return _one_ring_operator(self.src, self.dst, half_cot[:, None] * e, len(self.vertices))
+        return one_ring_operator(self.src, self.dst, half_cot[:, None] * e, len(self.vertices))
 
     @functools.cached_property
     def solver(self):
@@ -159,7 +159,7 @@ class ACAPReference:
         b : (n, 3 k) float   column ``3 s + c`` is coordinate c of part s
         """
         k, n = T.shape[:2]
-        b = self._rhs_operator @ T.reshape(k, 9 * n).T  # (3n, k)
+        b = self.rhs_operator @ T.reshape(k, 9 * n).T  # (3n, k)
         return b.reshape(n, 3, k).transpose(0, 2, 1).reshape(n, 3 * k)
 
     def solve(self, b):
@@ -169,7 +169,7 @@ class ACAPReference:
         return p
 
 
-def _one_ring_operator(src, dst, d, n):
+def one_ring_operator(src, dst, d, n):
     """Sparse ``(3n, 9n)`` map ``X -> y`` with ``y_i = sum_{i->j} (X_i + X_j) d_ij``.
 
     ``X`` stacks per-vertex 3x3 matrices (row-major, 9 numbers per vertex) and
@@ -468,6 +468,13 @@ def polar(T, tol=1e-13, max_iter=30):
         R[rest] = U @ Vt
     S = np.swapaxes(R, 1, 2) @ T
     return R, 0.5 * (S + np.swapaxes(S, 1, 2))
+
+
+def cofactors(T):
+    """Cofactor matrices ``det(T) T^-T`` of ``(..., 3, 3)`` matrices (they carry normals)."""
+    T = np.asarray(T, dtype=np.float64)
+    flat = T.reshape(-1, 9).T
+    return _cofactors(flat).T.reshape(T.shape)
 
 
 def _cofactors(X):

@@ -1,7 +1,6 @@
-"""The quick-start job: template -> demo part -> OBB -> ACAP encode/decode -> pictures.
-
-It grows with the toolkit; today it exercises the geometry core end to end on a built-in
-part (a tapered, bent and twisted chair leg made from the template itself).
+"""The geometry-core part of the quick start: template -> demo part -> OBB -> ACAP
+encode/decode -> pictures, on a built-in part (a tapered, bent and twisted chair leg
+made from the template itself). ``pipelines.quickstart`` runs it first.
 """
 
 import json

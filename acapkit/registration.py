@@ -150,7 +150,7 @@ class _Level:
         # which would leave shear unregularised
         self.laplacian = topology.laplacian(ref.edges, np.ones(len(ref.edges)), n).tocsr()
         e = vertices[ref.src] - vertices[ref.dst]
-        self.arap_operator = acap._one_ring_operator(ref.src, ref.dst, e, n)
+        self.arap_operator = acap.one_ring_operator(ref.src, ref.dst, e, n)
         self.neighbors = topology.adjacency(ref.edges, n)
         self.degree = np.asarray(self.neighbors.sum(axis=1)).ravel()
         # faces around each vertex, padded with -1 (closest-point queries)
@@ -301,7 +301,7 @@ def _fit_level(level, x, B, target, reverse, iterations, rigidity, options):
         # ARAP rotations: polar factors of the one-ring covariances between the current
         # shape and the placed template, with the vertex normals as one more pair so
         # flat one-rings have full rank (the identity for x = rest)
-        cov = (level.acap._encode_operator @ x.reshape(-1)).reshape(n, 3, 3) @ B.T
+        cov = (level.acap.encode_operator @ x.reshape(-1)).reshape(n, 3, 3) @ B.T
         cov += normal_weight * normals_x[:, :, None] * rest_normals[:, None, :]
         R, _ = acap.polar(cov)
         rhs += lam * level.arap_rhs(R @ B)
@@ -395,11 +395,7 @@ def _inverted_faces(registered, gradients=None):
     """``(10800,) bool``: the faces :func:`count_inverted` counts."""
     t = get_template()
     T = t.acap.deformation_gradients(registered) if gradients is None else gradients
-    Tf = T[t.faces].mean(axis=1)
-    cof = np.stack(
-        [topology.cross(Tf[:, 1], Tf[:, 2]), topology.cross(Tf[:, 2], Tf[:, 0]), topology.cross(Tf[:, 0], Tf[:, 1])],
-        axis=1,
-    )
+    cof = acap.cofactors(T[t.faces].mean(axis=1))
     predicted = np.einsum("fij,fj->fi", cof, _face_normals(t.vertices, t.faces))
     return np.einsum("fi,fi->f", predicted, _face_normals(registered, t.faces)) <= 0
 

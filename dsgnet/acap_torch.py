@@ -53,7 +53,7 @@ class ACAPDecoder(torch.nn.Module):
             raise ValueError(f"unknown backend {backend!r}")
         self.reference = as_reference(reference)
         self.backend = backend
-        op = self.reference._rhs_operator.tocoo()
+        op = self.reference.rhs_operator.tocoo()
         self.register_buffer(
             "rhs_operator",
             torch.sparse_coo_tensor(

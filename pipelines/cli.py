@@ -1,4 +1,7 @@
-"""`acapkit preprocess` (the command lives here, above acapkit, and joins its CLI)."""
+"""`acapkit preprocess` and `acapkit demo` (they compose the layers, so they live here)."""
+
+import os
+import shutil
 
 import click
 
@@ -6,7 +9,7 @@ from acapkit.cli import main
 from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
 from pipelines import executors
-from pipelines.preprocess import find_shapes, preprocess
+from pipelines.preprocess import CACHE_DIR, find_shapes, preprocess
 from pipelines.stages import Params
 
 
@@ -60,11 +63,6 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
 
 
 def _drop_cache(out_dir):
-    import os
-    import shutil
-
-    from pipelines.preprocess import CACHE_DIR
-
     shutil.rmtree(os.path.join(out_dir, CACHE_DIR), ignore_errors=True)
 
 
