@@ -6,8 +6,11 @@ surface by a Gauss-Newton non-rigid ICP (in the spirit of Zollhofer et al.):
 - data terms: every template vertex is pulled to the tangent plane of its nearest target
   sample (point-to-plane), and a subset of target samples pulls its nearest template
   vertex (point-to-point), so thin protrusions and concave corners get covered;
-- a local-rigidity (ARAP) regulariser about the placed template, with per-vertex
-  rotations re-estimated each iteration and a weight that decays geometrically;
+- a local regulariser about the placed template, with a per-vertex linear map
+  re-estimated each iteration and a weight that decays geometrically: by default the
+  one-ring's own least-squares deformation gradient (it penalises a gradient that
+  changes between neighbours, not a uniform shrink, so the box's faces compress onto
+  narrow strips instead of buckling into pleats), or its rotation (ARAP);
 - one sparse linear solve per iteration (the three coordinates share the matrix).
 
 The target is sampled (area-weighted), so the cost does not grow with its triangle
@@ -40,12 +43,14 @@ class Options:
     levels : tuple of (segments, iterations, rigidity_start, rigidity_end)
       Coarse to fine: the template subdivided ``segments`` times per cube edge (30 is
       the template itself, and must come last), the Gauss-Newton iterations on it and
-      its ARAP weight schedule (geometric). Each level starts from the previous one's
+      its regulariser weight schedule (geometric). Each level starts from the previous one's
       result, interpolated.
     samples : int              target surface samples (point-to-plane targets)
     reverse_samples : int      of those, how many pull the template's closest point
     reverse_weight : float     weight of that pull (fades out over each level)
     min_facing : float         cosine below which a vertex ignores a sample facing away
+    local_model : str          "affine" (the one-ring's deformation gradient) or "rigid"
+                               (its rotation, ARAP): what the regulariser keeps
     seed : int                 sampling seed (results are deterministic)
     report_samples : int       surface samples per side for the quality report
     """
@@ -55,6 +60,7 @@ class Options:
     reverse_samples: int = 3000
     reverse_weight: float = 1.0
     min_facing: float = 0.3
+    local_model: str = "affine"
     seed: int = 0
     report_samples: int = 10000
 
@@ -216,6 +222,8 @@ def register(vertices, faces, options=Options(), source="part"):
     """
     if not options.levels or options.levels[-1][0] != 30:
         raise ValueError("the last registration level must be the template (30 segments)")
+    if options.local_model not in ("affine", "rigid"):
+        raise ValueError(f"unknown local_model {options.local_model!r} (affine or rigid)")
     start = time.perf_counter()
     v, f, notes = clean_mesh(vertices, faces, source)
     box = obb.fit_obb(v, source=source)
@@ -227,7 +235,7 @@ def register(vertices, faces, options=Options(), source="part"):
     normals = outward_normals(target_v, f, (box.rotation, box.size / scale))[sample_faces]
     reverse = samples[:: max(1, len(samples) // options.reverse_samples)]
 
-    # the template placed in the box (the ARAP rest shape): x = B p, B = R diag(size) * 2
+    # the template placed in the box (the regulariser's rest shape): x = B p, B = R diag(size) * 2
     B = box.rotation * (box.size * 2.0) / scale
     spacing = np.sqrt(topology.face_areas(target_v, f).sum() / len(samples))  # between samples
     target = _Target(samples, normals, spacing)
@@ -276,6 +284,7 @@ def _fit_level(level, x, B, target, reverse, iterations, rigidity, options):
     rest_normals = topology.vertex_normals(rest, faces)
     rest_edges = rest[level.acap.src] - rest[level.acap.dst]
     normal_weight = float(np.einsum("ij,ij->i", rest_edges, rest_edges).mean())
+    moment_inv = _rest_moment_inverse(level, B, normal_weight * rest_normals[:, :, None] * rest_normals[:, None, :])
     w_reverse = options.reverse_weight * n / len(reverse)
     rigid0, rigid1 = rigidity
     for k in range(iterations):
@@ -298,16 +307,36 @@ def _fit_level(level, x, B, target, reverse, iterations, rigidity, options):
             if len(far):
                 data = data + rev_w * (W.T @ W)
                 rhs += rev_w * (W.T @ reverse[far])
-        # ARAP rotations: polar factors of the one-ring covariances between the current
-        # shape and the placed template, with the vertex normals as one more pair so
-        # flat one-rings have full rank (the identity for x = rest)
+        # local maps from the one-ring covariances between the current shape and the
+        # placed template, with the vertex normals as one more pair so flat one-rings
+        # have full rank (the identity for x = rest)
         cov = (level.acap.encode_operator @ x.reshape(-1)).reshape(n, 3, 3) @ B.T
         cov += normal_weight * normals_x[:, :, None] * rest_normals[:, None, :]
-        R, _ = acap.polar(cov)
-        rhs += lam * level.arap_rhs(R @ B)
+        if options.local_model == "affine":
+            M = cov @ moment_inv  # least-squares gradient: a shrinking region stays flat
+        else:
+            M, _ = acap.polar(cov)  # ARAP: edge lengths kept, so compression buckles
+        rhs += lam * level.arap_rhs(M @ B)
         A = ((2.0 * lam) * level.laplacian + data).tocsr()
         x = _block_cg(A, rhs, x)
     return x
+
+
+def _rest_moment_inverse(level, B, normal_pairs):
+    """Inverse one-ring second moments of the placed template, ``(n, 3, 3)``.
+
+    ``(sum_j w_ij (B e_ij)(B e_ij)^T + normal_pairs_i)^-1``, with the same edge weights as
+    the covariances, so ``cov @ inverse`` is the one-ring's least-squares gradient
+    relative to the placed template.
+
+    Parameters
+    ----------
+    B : (3, 3) float              the template's placement
+    normal_pairs : (n, 3, 3)      the normal pair's term, ``w n_rest n_rest^T``
+    """
+    ref = level.acap
+    edge_moment = np.linalg.inv(ref.moment_inv) - ref.normal_rows[:, :, None] * ref.normal_rows[:, None, :]
+    return np.linalg.inv(B @ edge_moment @ B.T + normal_pairs)
 
 
 def _block_cg(A, B, X, tol=1e-8, max_iter=200):

@@ -107,3 +107,19 @@ def test_cli_register(tmp_path):
     (tmp_path / "empty.obj").write_text("")
     result = CliRunner().invoke(main, ["register", str(tmp_path / "empty.obj"), "-o", str(out)])
     assert result.exit_code == 1 and "empty.obj" in result.output and "Traceback" not in result.output
+
+
+@pytest.mark.parametrize("name", ["cylinder", "bevelled bar"])
+def test_smooth_parts_register_without_folds(name):
+    # capsule and thin panel: above; the bent plank and torus segment still fold
+    v, f = procedural.PARTS[name]()
+    r = registration.register(v, f, FAST).report
+    assert r["chamfer_mean"] < 2e-4 and r["inverted_triangles"] == 0 and r["min_det"] > 0
+
+
+def test_rigid_local_model_still_available():
+    v, f = procedural.capsule()
+    r = registration.register(v, f, registration.Options(report_samples=2000, local_model="rigid")).report
+    assert r["chamfer_mean"] < 2e-3
+    with pytest.raises(ValueError, match="local_model"):
+        registration.register(v, f, registration.Options(local_model="elastic"))
