@@ -11,6 +11,8 @@ applied to the incoming gradient. On CPU it uses acapkit's cached sparse LU; on 
 devices a dense inverse held on the device (one matrix product per batch).
 """
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -28,6 +30,19 @@ class _PinnedSolve(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         return ctx.decoder._solve(grad), None
+
+
+class _SparseApply(torch.autograd.Function):
+    """``y = A x`` for a fixed sparse ``A`` (CSR, with its transpose for the backward pass)."""
+
+    @staticmethod
+    def forward(ctx, x, A, At):
+        ctx.At = At
+        return A @ x
+
+    @staticmethod
+    def backward(ctx, grad):
+        return ctx.At @ grad, None, None
 
 
 class ACAPDecoder(torch.nn.Module):
@@ -53,15 +68,7 @@ class ACAPDecoder(torch.nn.Module):
             raise ValueError(f"unknown backend {backend!r}")
         self.reference = as_reference(reference)
         self.backend = backend
-        op = self.reference.rhs_operator.tocoo()
-        self.register_buffer(
-            "rhs_operator",
-            torch.sparse_coo_tensor(
-                np.stack([op.row, op.col]), op.data, op.shape, dtype=torch.float64,
-                check_invariants=True,
-            ).coalesce(),
-            persistent=False,
-        )
+        self._rhs = {}  # (device, dtype) -> CSR operator and its transpose
         self.register_buffer(
             "reference_mean",
             torch.as_tensor(self.reference.vertices.mean(axis=0)),
@@ -78,14 +85,25 @@ class ACAPDecoder(torch.nn.Module):
             raise ValueError(f"features must be (B, {self.n_vertices}, 9), got {tuple(features.shape)}")
         B, n = features.shape[:2]
         T = deformation_from_features(features)  # (B, n, 3, 3)
-        op = self.rhs_operator.to(dtype=T.dtype)
-        b = torch.sparse.mm(op, T.reshape(B, 9 * n).T)  # (3n, B)
+        b = _SparseApply.apply(T.reshape(B, 9 * n).T, *self._rhs_operator(T.device, T.dtype))  # (3n, B)
         b = b.reshape(n, 3, B).permute(0, 2, 1).reshape(n, 3 * B)
         x = _PinnedSolve.apply(b[1:], self)
         p = torch.cat([torch.zeros_like(b[:1]), x], dim=0)
         p = p.reshape(n, B, 3).permute(1, 0, 2)
         target = self.reference_mean.to(p) if center is None else center.reshape(-1, 1, 3)
         return p - p.mean(dim=1, keepdim=True) + target.reshape(-1, 1, 3)
+
+    def _rhs_operator(self, device, dtype):
+        key = (str(device), dtype)
+        if key not in self._rhs:
+            op = self.reference.rhs_operator.tocsr()
+            with warnings.catch_warnings():  # "sparse CSR support is in beta": matmul is all we use
+                warnings.simplefilter("ignore", UserWarning)
+                self._rhs[key] = tuple(
+                    torch.sparse_csr_tensor(m.indptr, m.indices, m.data, m.shape, dtype=dtype, device=device)
+                    for m in (op, op.T.tocsr())
+                )
+        return self._rhs[key]
 
     def _use_dense(self, device):
         return self.backend == "dense" or (self.backend == "auto" and device.type != "cpu")

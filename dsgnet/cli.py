@@ -1,5 +1,6 @@
-"""The ``dsgnet`` command line (training and applications arrive with the model)."""
+"""The ``dsgnet`` command line: training (applications arrive next)."""
 
+import os
 import time
 
 import click
@@ -53,3 +54,101 @@ def info(device, quiet):
         click.echo(f"torch ACAP decode vs numpy: max |diff| {error:.2e} (float32), {elapsed * 1e3:.1f} ms")
     if error > 1e-5:
         raise click.ClickException(f"torch decode differs from numpy by {error:.2e} (> 1e-5)")
+
+
+@main.command()
+@click.argument("shards", type=click.Path())
+@click.option("--out", "-o", required=True, type=click.Path(), help="Run folder: checkpoint, metrics.jsonl, loss.png.")
+@click.option("--steps", default=1000, show_default=True, help="Total optimiser steps (a resumed run stops here too).")
+@click.option("--batch-size", default=16, show_default=True, help="Shapes per step (over all processes).")
+@click.option("--lr", default=1e-3, show_default=True, help="Adam learning rate; x0.9 every 100 steps.")
+@click.option("--seed", default=0, show_default=True, help="Seeds the weights, the batches and the noise.")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:1 ...")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its last checkpoint.")
+@click.option("--no-cycle", is_flag=True, help="Ablation: no cycled disentanglement.")
+@click.option("--no-edges", is_flag=True, help="Ablation: no relations (no message passing, no edge terms).")
+@click.option("--vertex-parts", default=16, show_default=True,
+              help="Leaves per batch whose decoded vertices enter the vertex loss.")
+@click.option("--checkpoint-every", default=100, show_default=True, help="Steps between checkpoints.")
+@click.option("--eval-every", default=50, show_default=True,
+              help="Steps between held-out reconstruction checks (0: never).")
+@click.option("--time-limit", default=0.0, help="Stop (with a checkpoint) after this many minutes; 0: no limit.")
+@click.option("--threads", default=0, help="Torch CPU threads (0: torch's default, all cores).")
+@click.option("--quiet", "-q", is_flag=True, help="No progress and no summary.")
+def train(shards, out, steps, batch_size, lr, seed, device, resume, no_cycle, no_edges, vertex_parts,
+          checkpoint_every, eval_every, time_limit, threads, quiet):
+    """Train DSG-Net on the train split of SHARDS (from `acapkit preprocess`).
+
+    Writes into OUT a checkpoint (every --checkpoint-every steps and at the end),
+    config.json, metrics.jsonl (one JSON line per step with `loss` and every term) and
+    loss.png. The same seed gives the same run; a run stopped and restarted with
+    --resume ends exactly as an uninterrupted one. Several processes:
+    `torchrun --nproc-per-node N dsgnet train ...` (gloo on CPU, NCCL on CUDA).
+
+    Checked before the first step: the shards' template and format version, a
+    non-empty split, at most 10 children per parent, labels inside the semantics.
+    """
+    import torch
+
+    from acapkit.errors import InputError
+    from dsgnet.model import Config
+    from dsgnet.train import Options, Run, init_distributed
+
+    if threads:
+        torch.set_num_threads(threads)
+    options = Options(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
+                      vertex_parts=vertex_parts, checkpoint_every=checkpoint_every, eval_every=eval_every,
+                      time_limit=60.0 * time_limit)
+    config = Config(cycle=not no_cycle, edges=not no_edges)
+    init_distributed(device)
+    try:
+        run = Run(shards, out, options, config, resume=resume, log=(lambda _m: None) if quiet else click.echo)
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from None
+    rank0 = run.rank == 0
+    show = not quiet and rank0
+    first_step = run.step
+    todo = max(0, steps - run.step)
+    if show:
+        n_params = sum(p.numel() for p in run.model.parameters())
+        click.echo(f"training on {len(run.data)} shapes of {shards} ({run.data.shards.category}), "
+                   f"{n_params / 1e6:.1f}M parameters, {run.world} process(es), device {device}; "
+                   f"steps {run.step + 1}..{steps}")
+    from acapkit.cli.progress import Progress
+
+    progress = Progress(todo, quiet=not show, label="steps")
+
+    def report(record):
+        progress.advance()
+        if progress.live:
+            progress.label = f"steps  loss {record['loss']:.3f}"
+
+    t0 = time.perf_counter()
+    try:
+        records = run.train(report)
+    except FloatingPointError as exc:
+        raise click.ClickException(f"{out}: {exc}") from None
+    progress.done()
+    if show and records:
+        _train_summary(records, out, time.perf_counter() - t0, run.step - first_step)
+
+
+def _train_summary(records, out, seconds, steps_run):
+    last = records[-1]
+    window = records[-min(20, len(records)):]
+    rate = sum(r["shapes_per_s"] for r in window) / len(window)
+    click.echo(f"{steps_run} steps in {seconds:.0f} s, {rate:.1f} shapes/s (last {len(window)} steps)")
+    first = records[0]
+    click.echo(f"{'term':<14}{'first':>12}{'last':>12}")
+    for key in ("loss", "geometry", "vertex", "box", "exists", "label", "edges", "cycle_code", "cycle_recon"):
+        if key in last:
+            click.echo(f"{key:<14}{first[key]:>12.4g}{last[key]:>12.4g}")
+    ev = [r for r in records if "eval_vertex_rms" in r]
+    if ev:
+        click.echo(f"held-out RMS vertex error: {ev[0]['eval_vertex_rms']:.4g} (step {ev[0]['step']}) -> "
+                   f"{ev[-1]['eval_vertex_rms']:.4g} (step {ev[-1]['step']})")
+    click.echo(f"run folder: {out} (checkpoint.pt, metrics.jsonl, {os.path.join(out, 'loss.png')})")
+
+
+if __name__ == "__main__":  # torchrun --nproc-per-node N -m dsgnet.cli train ...
+    main()

@@ -1,0 +1,110 @@
+"""Training throughput: the batched, level-by-level path against the per-shape reference.
+
+    python benchmarks/bench_training.py [--shards SHARDS] [--batch-size 16] [--steps 5]
+
+Measures optimiser steps (forward, backward, Adam) on the train split at the default
+network size: shapes/s of the batched path with and without the cycle, of the per-shape
+recursion (the authors' way; no cycle, which it does not implement), their ratio, and
+the process's peak memory. Without --shards it first builds shards of 48 SynChair
+shapes (every 9th structure, 8 geometries) in a temporary folder (a few minutes).
+"""
+
+import argparse
+import os
+import resource
+import tempfile
+import time
+
+import torch
+
+from acapkit import synchair
+from dsgnet import reference
+from dsgnet.data import TreeDataset, collate
+from dsgnet.model import Config, DSGNet
+from dsgnet.train import batch_indices, pair_items
+from pipelines.preprocess import preprocess
+from pipelines.stages import Params
+
+
+def build_shards(folder):
+    synchair.generate(os.path.join(folder, "shapes"), structures=list(range(0, 54, 9)), variations=8, workers=2)
+    preprocess(os.path.join(folder, "shapes"), os.path.join(folder, "shards"), Params(), workers=2, log=lambda *_: None)
+    return os.path.join(folder, "shards")
+
+
+def time_steps(step, steps):
+    step(0)  # warm-up: caches, factorisations, allocator
+    t = time.perf_counter()
+    for s in range(1, steps + 1):
+        step(s)
+    return (time.perf_counter() - t) / steps
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--shards")
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--reference-steps", type=int, default=2)
+    args = ap.parse_args()
+    shards = args.shards or build_shards(tempfile.mkdtemp(prefix="bench_training_"))
+    data = TreeDataset(shards)
+    mean, std = data.feature_stats()
+    B = args.batch_size
+    torch.manual_seed(0)
+    model = DSGNet(len(data.vocab), data.vocab.allowed, Config(), mean, std)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    n_params = sum(p.numel() for p in model.parameters())
+    items_of = lambda s: [data[i] for i in batch_indices(len(data), B, s, seed=0)]  # noqa: E731
+    for s in range(args.steps + 1):  # read every batch once, so no timing includes the disk
+        items_of(s)
+    parts = sum(len(it.centers) for s in range(args.steps + 1) for it in items_of(s)) / (args.steps + 1) / B
+
+    def batched(cycle):
+        def step(s):
+            items = items_of(s)
+            noise = torch.randn(len(items), 2, model.config.latent)
+            pair = collate(pair_items(items), 16, seed=s) if cycle else None
+            out = model(collate(items, 16, seed=s), pair, noise=noise)
+            opt.zero_grad()
+            out["loss"].backward()
+            opt.step()
+        return step
+
+    def per_shape(s):
+        items = items_of(s)
+        out = reference.shape_losses(model, items, vertex_masks=[it.centers[:, 0] * 0 > 1 for it in items])
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+
+    print(f"{len(data)} training shapes, {parts:.1f} parts per shape, batch {B}, {n_params / 1e6:.1f}M parameters, "
+          f"{torch.get_num_threads()} threads")  # fmt: skip
+    model.config.cycle = False
+    t_plain = time_steps(batched(False), args.steps)
+    model.config.cycle = True
+    t_cycle = time_steps(batched(True), args.steps)
+    # the reference path gets no vertex loss here (an empty mask) and no cycle: a lower bound on its cost
+    model.config.cycle = False
+    t_ref = time_steps(per_shape, args.reference_steps)
+    model.config.cycle = False
+    t_plain_novertex = time_steps(lambda s: _novertex_step(model, opt, items_of(s)), args.steps)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    print(f"{'path':<44}{'s/step':>9}{'shapes/s':>10}")
+    print(f"{'batched, cycle on (the default)':<44}{t_cycle:>9.2f}{B / t_cycle:>10.1f}")
+    print(f"{'batched, no cycle':<44}{t_plain:>9.2f}{B / t_plain:>10.1f}")
+    print(f"{'batched, no cycle, no vertex loss':<44}{t_plain_novertex:>9.2f}{B / t_plain_novertex:>10.1f}")
+    print(f"{'per shape (reference), no cycle, no vertex':<44}{t_ref:>9.2f}{B / t_ref:>10.1f}")
+    print(f"batched vs per shape, both without cycle and vertex loss: {t_ref / t_plain_novertex:.1f}x faster")
+    print(f"peak memory (process RSS): {peak:.2f} GB")
+
+
+def _novertex_step(model, opt, items):
+    out = model(collate(items, 0), noise=torch.randn(len(items), 2, model.config.latent))
+    opt.zero_grad()
+    out["loss"].backward()
+    opt.step()
+
+
+if __name__ == "__main__":
+    main()

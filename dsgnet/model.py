@@ -1,0 +1,480 @@
+"""DSG-Net: structure VAE + geometry VAE + conditional part VAE, with cycled disentanglement.
+
+The paper's section 3, processed a whole batch at a time, level by level:
+
+- **Encoding** (bottom-up). Each leaf's structure code is ``Enc_PS([label ; instance])``;
+  its geometry code is ``Enc_PG([X ; c], f^S)``, conditioned on the structure code. A
+  parent's codes come from its children by two rounds of message passing along the
+  relations and max-pooling (``Enc_RvS`` with the parent's ``[label ; instance]``,
+  ``Enc_RvG``). The roots go through two Gaussian samplers: ``z_s``, ``z_g``.
+- **Decoding** (top-down, teacher-forced in training). ``Dec_RvS`` turns a parent's
+  structure feature into 10 child slots with existence, label (restricted to the
+  parent's allowed children), leaf and relation logits; ``Dec_RvG`` turns its geometry
+  feature into 10 slots, passing messages along the *predicted* relations. A box per
+  slot, from both features, matches slots to the ground-truth children (Hungarian on box
+  Chamfer). Matched leaves decode their ACAP feature and centre with ``Dec_PG``,
+  conditioned on the decoded structure feature.
+- **Losses** (per shape, summed over its nodes; the batch loss is the mean over shapes):
+  existence, label, leaf, relation logits, box Chamfer, StructureNet's symmetry and
+  adjacency terms on the boxes, the normalised ACAP + centre error, a vertex error
+  through the differentiable ACAP decode, the two KL terms, and the cycle: for pairs
+  ``(A, B)`` the shape ``C = (S_A, G_B)`` is decoded along A's structure, re-encoded, its
+  codes pulled to ``(S_A, G_B)``, and ``A' = (S_C, G_A)``, ``B' = (S_B, G_C)`` are
+  reconstructed against A and B.
+
+:mod:`dsgnet.reference` walks the same blocks one node at a time, as the authors' code
+does; the tests check that both give the same losses and gradients.
+"""
+
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from torch import nn
+from torch.nn import functional as F
+
+from dsgnet.acap_torch import ACAPDecoder
+from dsgnet.data import EDGE_TYPES
+from dsgnet.modules import (
+    BoxHead,
+    ChildDecoder,
+    ChildEncoder,
+    MeshPyramid,
+    PartDecoder,
+    PartEncoder,
+    Sampler,
+    act,
+    box_points,
+    kl_divergence,
+    point_chamfer,
+)
+
+#: Loss weights: StructureNet's for the structure terms, the paper's 100 for geometry, the
+#: authors' 0.001 for KL.
+LOSS_WEIGHTS = {
+    "box": 20.0, "exists": 1.0, "label": 0.1, "leaf": 1.0, "edges": 1.0, "sym": 1.0, "adj": 1.0,
+    "geometry": 100.0, "vertex": 100.0, "kl_s": 0.001, "kl_g": 0.001, "cycle_code": 1.0, "cycle_recon": 1.0,
+}  # fmt: skip
+
+#: The per-shape reconstruction terms (those a decode produces).
+RECON_TERMS = ("box", "exists", "label", "leaf", "edges", "sym", "adj", "geometry", "vertex")
+
+
+@dataclass
+class Config:
+    """Network sizes and switches (stored in checkpoints)."""
+
+    feat: int = 128
+    hidden: int = 128
+    latent: int = 128
+    part_hidden: int = 256
+    part_channels: tuple = (16, 8)
+    max_children: int = 10
+    iterations: int = 2
+    edges: bool = True  # False: the paper's "without edges" ablation (no relations anywhere)
+    cycle: bool = True  # False: the "without cycle disentanglement" ablation
+    weights: dict = field(default_factory=lambda: dict(LOSS_WEIGHTS))
+
+    def to_json(self):
+        d = asdict(self)
+        d["part_channels"] = list(self.part_channels)
+        return d
+
+    @classmethod
+    def from_json(cls, d):
+        d = dict(d)
+        d["part_channels"] = tuple(d["part_channels"])
+        return cls(**d)
+
+
+class DSGNet(nn.Module):
+    """The whole network.
+
+    Parameters
+    ----------
+    n_labels : int
+    allowed : (n_labels, n_labels) bool   allowed[p, c]: label c may be a child of p
+    config : Config
+    feature_mean, feature_std : (9,) float  per-channel ACAP normalisation (from the training set)
+    """
+
+    def __init__(self, n_labels, allowed, config=None, feature_mean=None, feature_std=None):
+        super().__init__()
+        self.config = c = config or Config()
+        K = c.max_children
+        self.n_labels = n_labels
+        self.register_buffer("allowed", torch.as_tensor(np.asarray(allowed), dtype=torch.bool))
+        mean = np.zeros(9) if feature_mean is None else np.asarray(feature_mean)
+        std = np.ones(9) if feature_std is None else np.asarray(feature_std)
+        self.register_buffer("feature_mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("feature_std", torch.as_tensor(std, dtype=torch.float32))
+        pyramid = MeshPyramid()
+        self.struct_leaf = nn.Linear(n_labels + K, c.feat)
+        self.struct_encoder = ChildEncoder(c.feat, c.hidden, n_labels + K, c.iterations, len(EDGE_TYPES))
+        self.geom_encoder = ChildEncoder(c.feat, c.hidden, 0, c.iterations, len(EDGE_TYPES))
+        self.part_encoder = PartEncoder(pyramid, c.feat, c.feat, c.part_channels, c.part_hidden)
+        self.part_decoder = PartDecoder(pyramid, c.feat, c.feat, c.part_channels, c.part_hidden)
+        self.struct_sampler = Sampler(c.feat, c.latent)
+        self.geom_sampler = Sampler(c.feat, c.latent)
+        self.struct_root = nn.Linear(c.latent, c.feat)
+        self.geom_root = nn.Linear(c.latent, c.feat)
+        self.struct_decoder = ChildDecoder(c.feat, c.hidden, K, c.iterations, len(EDGE_TYPES), n_labels)
+        self.geom_decoder = ChildDecoder(c.feat, c.hidden, K, c.iterations, len(EDGE_TYPES))
+        self.box_head = BoxHead(c.feat, c.hidden)
+        self.acap = ACAPDecoder()
+
+    # -- features ---------------------------------------------------------------------
+
+    def normalize(self, features):
+        return (features - self.feature_mean) / self.feature_std
+
+    def denormalize(self, features):
+        return features * self.feature_std + self.feature_mean
+
+    def label_codes(self, labels, instance):
+        """``[label one-hot ; instance one-hot]``: ``(n,), (n,) -> (n, n_labels + K)``."""
+        K = self.config.max_children
+        dtype = self.feature_mean.dtype
+        return torch.cat([F.one_hot(labels, self.n_labels).to(dtype),
+                          F.one_hot(instance.clamp(max=K - 1), K).to(dtype)], dim=-1)  # fmt: skip
+
+    # -- encoding ---------------------------------------------------------------------
+
+    def encode(self, batch, codes=None, features=None, centers=None, edges=None):
+        """Root features ``(B, feat), (B, feat)`` (structure, geometry) of a batch's trees.
+
+        ``codes`` (N, n_labels + K), normalised ``features`` (P, V, 9), ``centers`` (P, 3)
+        and ``edges`` (E, 3) replace the batch's own (the cycle re-encodes decoded shapes).
+        """
+        codes = self.label_codes(batch.label, batch.instance) if codes is None else codes
+        features = self.normalize(batch.features) if features is None else features
+        centers = batch.centers if centers is None else centers
+        edges = batch.edges if edges is None else edges
+        if not self.config.edges:
+            edges = edges[:0]
+        s_next = g_next = None
+        for d in reversed(range(batch.depth)):
+            lo, hi = batch.levels[d]
+            s = act(self.struct_leaf(codes[lo:hi]))
+            g = s.new_zeros(hi - lo, self.config.feat)
+            leaves = torch.nonzero(batch.leaf[lo:hi])[:, 0]
+            if len(leaves):
+                parts = batch.part[lo + leaves]
+                g = g.index_put((leaves,), self.part_encoder(features[parts], centers[parts], s[leaves]))
+            if d + 1 < batch.depth:
+                clo, chi = batch.levels[d + 1]
+                parent = batch.parent[clo:chi] - lo
+                level_edges = _level_edges(edges, clo, chi)
+                inner = torch.nonzero(~batch.leaf[lo:hi])[:, 0]
+                s_in = self.struct_encoder(s_next, parent, hi - lo, level_edges, extra=codes[lo:hi])
+                g_in = self.geom_encoder(g_next, parent, hi - lo, level_edges)
+                s = s.index_put((inner,), s_in[inner])
+                g = g.index_put((inner,), g_in[inner])
+            s_next, g_next = s, g
+        return s_next, g_next
+
+    # -- teacher-forced decoding --------------------------------------------------------
+
+    def decode(self, batch, z_s, z_g):
+        """Decode codes ``(B, latent)`` along the batch's trees; the reconstruction losses.
+
+        Returns
+        -------
+        terms : dict of str -> (B,) float   per-shape sums of :data:`RECON_TERMS`
+        trace : list of dict                per level, what the cycle reuses
+        """
+        B = batch.n_shapes
+        terms = defaultdict(lambda: z_s.new_zeros(B))
+
+        def add(name, values, shapes):
+            terms[name] = terms[name].index_add(0, shapes, values)
+
+        gt_points = box_points(batch.box)
+        fs, fg = act(self.struct_root(z_s)), act(self.geom_root(z_g))
+        root_box = self.box_head(fg, fs)
+        add("box", point_chamfer(box_points(root_box), gt_points[batch.roots]), batch.shape[batch.roots])
+        trace, vertex_inputs = [], []
+        for d in range(batch.depth - 1):
+            lo, hi = batch.levels[d]
+            clo, chi = batch.levels[d + 1]
+            inner = torch.nonzero(~batch.leaf[lo:hi])[:, 0]
+            pos_of = torch.full((hi - lo,), -1, dtype=torch.long, device=inner.device)
+            pos_of[inner] = torch.arange(len(inner), device=inner.device)
+            child = torch.arange(clo, chi, device=inner.device)
+            cpos = pos_of[batch.parent[child] - lo]
+            crank = batch.rank[child]
+            parent_rows = lo + inner
+            sd = self.struct_decoder(fs[inner], use_edges=self.config.edges)
+            gd = self.geom_decoder(fg[inner], edges=sd["edge_list"])
+            pts = box_points(self.box_head(gd["children"], sd["children"]))  # (n, K, 26, 3)
+            cost = point_chamfer(pts[cpos].detach(), gt_points[child][:, None])  # (nc, K)
+            slot = match_children(cost, cpos)
+            level = _level_losses(self, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi)
+            vertex_inputs.append(level.pop("vertex_inputs", None))
+            for name, (values, shapes) in level.items():
+                add(name, values, shapes)
+            trace.append({"inner": inner, "cpos": cpos, "slot": slot, "sd": sd, "clo": clo, "chi": chi})
+            fs, fg = sd["children"][cpos, slot], gd["children"][cpos, slot]
+        jobs = [v for v in vertex_inputs if v is not None]
+        if jobs:  # one differentiable ACAP decode for the whole batch
+            X, c, parts, shapes = (torch.cat(x) for x in zip(*jobs))
+            v = self.acap(self.denormalize(X), c)
+            add("vertex", (v - batch.vertices[parts]).pow(2).sum(-1).mean(-1), shapes)
+        return {name: terms[name] for name in RECON_TERMS}, trace
+
+    def decode_leaf_geometry(self, geometry, structure):
+        """Dec_PG: ``(n, feat), (n, feat) -> (n, V, 9)`` normalised features, ``(n, 3)`` centres."""
+        return self.part_decoder(geometry, structure)
+
+    # -- decoding without ground truth ---------------------------------------------------
+
+    @torch.no_grad()
+    def decode_trees(self, z_s, z_g, root_label=0, max_depth=6, max_parts=64):
+        """Decode codes ``(B, latent)`` into new trees (inference: no teacher forcing).
+
+        A slot is a child when its existence logit is positive; its label is the best
+        allowed one; it is a leaf when its leaf logit is positive, when it has no
+        existing children, at ``max_depth``, or once the shape has ``max_parts`` leaves (an
+        untrained model would grow trees without end). Leaves decode their ACAP feature and
+        centre with Dec_PG; relations are the positive relation logits among existing
+        siblings.
+
+        Returns
+        -------
+        list of dict, one per shape: ``root`` (nested nodes ``{label, box (12,),
+        children, edges [(a, b, type)], part}``, ``part`` the leaf's row or None),
+        ``features (P, V, 9)`` and ``centers (P, 3)`` (float32 numpy, denormalised).
+        """
+        shapes = []
+        for b in range(len(z_s)):
+            fs, fg = act(self.struct_root(z_s[b : b + 1])), act(self.geom_root(z_g[b : b + 1]))
+            parts = []
+            root = self._decode_node(fs, fg, root_label, 0, (max_depth, max_parts), parts)
+            X = torch.cat([p[0] for p in parts]) if parts else z_s.new_zeros(0, 5402, 9)
+            c = torch.cat([p[1] for p in parts]) if parts else z_s.new_zeros(0, 3)
+            shapes.append({"root": root, "features": self.denormalize(X).cpu().numpy(), "centers": c.cpu().numpy()})
+        return shapes
+
+    def _decode_node(self, fs, fg, label, depth, limits, parts, leaf=False):
+        max_depth, max_parts = limits
+        node = {"label": int(label), "box": self.box_head(fg, fs)[0].cpu().numpy(), "children": [], "edges": [],
+                "part": None}  # fmt: skip
+        if not leaf and depth < max_depth and len(parts) < max_parts:
+            sd = self.struct_decoder(fs, use_edges=self.config.edges)
+            gd = self.geom_decoder(fg, edges=sd["edge_list"])
+            alive = torch.nonzero(sd["exists"][0] > 0)[:, 0].tolist()
+            labels = _masked_labels(sd["labels"][0], self.allowed[label]).argmax(-1)
+            for k in alive:
+                is_leaf = bool(sd["leaf"][0, k] > 0) or depth + 1 >= max_depth or len(parts) >= max_parts
+                node["children"].append(self._decode_node(sd["children"][:, k], gd["children"][:, k], int(labels[k]),
+                                                          depth + 1, limits, parts, is_leaf))  # fmt: skip
+            if self.config.edges:
+                for a in range(len(alive)):
+                    for b in range(a + 1, len(alive)):
+                        for t in torch.nonzero(sd["edges"][0, alive[a], alive[b]] > 0)[:, 0].tolist():
+                            node["edges"].append((a, b, t))
+        if not node["children"]:
+            node["edges"] = []
+            X, c = self.decode_leaf_geometry(fg, fs)
+            node["part"] = len(parts)
+            parts.append((X, c))
+        return node
+
+    @torch.no_grad()
+    def encode_means(self, batch):
+        """The codes' means ``(B, latent), (B, latent)`` (structure, geometry) of a batch's shapes."""
+        s_root, g_root = self.encode(batch)
+        return self.struct_sampler.mu(s_root), self.geom_sampler.mu(g_root)
+
+    # -- the cycle ---------------------------------------------------------------------
+
+    def decode_geometry_along(self, batch, trace, z_g):
+        """Leaf geometry decoded from ``z_g`` along the structure a decode traced.
+
+        Returns normalised features ``(P, V, 9)`` and centres ``(P, 3)`` for the batch's leaves.
+        """
+        P = len(batch.centers)
+        X = z_g.new_zeros(P, batch.features.shape[1], 9)
+        c = z_g.new_zeros(P, 3)
+        fg = act(self.geom_root(z_g))
+        for tr in trace:
+            sd, cpos, slot = tr["sd"], tr["cpos"], tr["slot"]
+            gd = self.geom_decoder(fg[tr["inner"]], edges=sd["edge_list"])
+            child = torch.arange(tr["clo"], tr["chi"], device=cpos.device)
+            leaves = torch.nonzero(batch.leaf[child])[:, 0]
+            if len(leaves):
+                Xl, cl = self.decode_leaf_geometry(gd["children"][cpos[leaves], slot[leaves]],
+                                                   sd["children"][cpos[leaves], slot[leaves]])  # fmt: skip
+                parts = batch.part[child[leaves]]
+                X, c = X.index_put((parts,), Xl), c.index_put((parts,), cl)
+            fg = gd["children"][cpos, slot]
+        return X, c
+
+    def traced_structure(self, batch, trace):
+        """Soft label codes ``(N, n_labels + K)`` and predicted relations ``(E, 3)`` of a traced decode.
+
+        Labels are the softmax of the (allowed) label logits, so the re-encoded structure
+        code is differentiable; instance ids and the root's label are the batch's.
+        """
+        codes = [self.label_codes(batch.label[: batch.levels[0][1]], batch.instance[: batch.levels[0][1]])]
+        K = self.config.max_children
+        edges = []
+        for tr in trace:
+            sd, cpos, slot, clo, chi = tr["sd"], tr["cpos"], tr["slot"], tr["clo"], tr["chi"]
+            child = torch.arange(clo, chi, device=cpos.device)
+            parent_label = batch.label[batch.parent[child]]
+            logits = _masked_labels(sd["labels"][cpos, slot], self.allowed[parent_label])
+            inst = F.one_hot(batch.instance[child].clamp(max=K - 1), K).to(logits.dtype)
+            codes.append(torch.cat([torch.softmax(logits, dim=-1), inst], dim=-1))
+            ii, jj = _sibling_pairs(cpos, batch.rank[child])
+            on = sd["edges"][cpos[ii], slot[ii], slot[jj]].detach() > 0  # (pairs, T)
+            k, t = torch.nonzero(on, as_tuple=True)
+            edges.append(torch.stack([child[ii[k]], child[jj[k]], t], dim=1))
+        flat = torch.cat(edges) if edges else batch.edges[:0]
+        return torch.cat(codes), flat
+
+    # -- the loss ----------------------------------------------------------------------
+
+    def forward(self, batch, pair_batch=None, noise=None):
+        """Per-shape loss terms and the weighted total.
+
+        Parameters
+        ----------
+        batch : TreeBatch
+        pair_batch : TreeBatch or None
+          The cycle's targets: ``batch``'s shapes followed by the same shapes rolled by
+          one (``B_i = A_{i+1}``). None (or ``config.cycle`` off) skips the cycle.
+        noise : (B, 2, latent) float or None
+          Standard normal samples for ``z_s`` and ``z_g``; None decodes the means. The
+          trainer draws them per shape and step, so they do not depend on how a batch
+          is split over processes.
+
+        Returns
+        -------
+        dict: ``loss`` (scalar), ``terms`` (name -> scalar batch mean), ``shape_terms``
+        (name -> (B,) per shape, detached).
+        """
+        w = self.config.weights
+        s_root, g_root = self.encode(batch)
+        z_s, mu_s, logvar_s = self.struct_sampler(s_root, None if noise is None else noise[:, 0])
+        z_g, mu_g, logvar_g = self.geom_sampler(g_root, None if noise is None else noise[:, 1])
+        terms, trace = self.decode(batch, z_s, z_g)
+        terms["kl_s"] = kl_divergence(mu_s, logvar_s)
+        terms["kl_g"] = kl_divergence(mu_g, logvar_g)
+        if self.config.cycle and pair_batch is not None and batch.n_shapes > 1:
+            terms.update(self.cycle_terms(batch, pair_batch, trace, z_s, z_g, mu_s, mu_g))
+        means = {name: value.mean() for name, value in terms.items()}
+        loss = sum(w[name] * value for name, value in means.items())
+        return {"loss": loss, "terms": means, "shape_terms": {k: v.detach() for k, v in terms.items()}}
+
+    def cycle_terms(self, batch, pair_batch, trace, z_s, z_g, mu_s, mu_g):
+        """The Cycled Disentanglement terms ``cycle_code`` and ``cycle_recon``, per shape ``(B,)``."""
+        B = batch.n_shapes
+        perm = torch.roll(torch.arange(B, device=z_s.device), -1)
+        X_c, c_c = self.decode_geometry_along(batch, trace, z_g[perm])
+        codes_c, edges_c = self.traced_structure(batch, trace)
+        s_root, g_root = self.encode(batch, codes=codes_c, features=X_c, centers=c_c, edges=edges_c)
+        s_c, g_c = self.struct_sampler.mu(s_root), self.geom_sampler.mu(g_root)
+        code = (s_c - mu_s.detach()).pow(2).sum(-1) + (g_c - mu_g[perm].detach()).pow(2).sum(-1)
+        pair_terms, _ = self.decode(pair_batch, torch.cat([s_c, z_s[perm]]), torch.cat([z_g, g_c]))
+        w = self.config.weights
+        recon = sum(w[name] * pair_terms[name] for name in RECON_TERMS if name in pair_terms)
+        return {"cycle_code": code, "cycle_recon": 0.5 * (recon[:B] + recon[B:])}
+
+
+# -- helpers shared with the reference path -------------------------------------------------
+
+
+def _level_edges(edges, clo, chi):
+    """The relations among rows ``clo:chi``, re-indexed from 0."""
+    sel = (edges[:, 0] >= clo) & (edges[:, 0] < chi)
+    e = edges[sel].clone()
+    e[:, :2] -= clo
+    return e
+
+
+def _masked_labels(logits, allowed):
+    return logits.masked_fill(~allowed, -1e4)
+
+
+def _sibling_pairs(cpos, crank):
+    """Index pairs ``(i, j)`` of children of one parent with ``rank_i < rank_j``."""
+    same = (cpos[:, None] == cpos[None, :]) & (crank[:, None] < crank[None, :])
+    ii, jj = torch.nonzero(same, as_tuple=True)
+    return ii, jj
+
+
+def match_children(cost, cpos):
+    """Hungarian assignment of each ground-truth child to a slot of its parent.
+
+    Parameters
+    ----------
+    cost : (nc, K) float   each child's box Chamfer to each slot of its parent
+    cpos : (nc,) long      the child's parent (position among the level's parents)
+
+    Returns
+    -------
+    (nc,) long: the slot matched to each child.
+    """
+    cost_np = cost.detach().cpu().double().numpy()
+    pos = cpos.cpu().numpy()
+    slot = np.empty(len(pos), dtype=np.int64)
+    order = np.argsort(pos, kind="stable")
+    bounds = np.flatnonzero(np.diff(pos[order])) + 1
+    for group in np.split(order, bounds):
+        if len(group):
+            rows, cols = linear_sum_assignment(cost_np[group])
+            slot[group[rows]] = cols
+    return torch.as_tensor(slot, device=cost.device)
+
+
+def _level_losses(model, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi):
+    """The loss terms of one level: name -> (values, shape index of each value)."""
+    out = {}
+    n, K = sd["exists"].shape
+    shapes_c = batch.shape[child]
+    target = torch.zeros_like(sd["exists"])
+    target[cpos, slot] = 1.0
+    out["exists"] = (F.binary_cross_entropy_with_logits(sd["exists"], target, reduction="none").sum(1),
+                     batch.shape[parent_rows])  # fmt: skip
+    logits = _masked_labels(sd["labels"][cpos, slot], model.allowed[batch.label[parent_rows][cpos]])
+    out["label"] = (F.cross_entropy(logits, batch.label[child], reduction="none"), shapes_c)
+    out["leaf"] = (F.binary_cross_entropy_with_logits(sd["leaf"][cpos, slot], batch.leaf[child].to(logits.dtype),
+                                                      reduction="none"), shapes_c)  # fmt: skip
+    own = pts[cpos, slot]  # (nc, 26, 3) the matched boxes
+    out["box"] = (point_chamfer(own, gt_points[child]), shapes_c)
+    if model.config.edges:
+        e = _level_edges(batch.edges, clo, chi)
+        maps, known = batch.sym_maps, batch.sym_known
+        sel = (batch.edges[:, 0] >= clo) & (batch.edges[:, 0] < chi)
+        maps, known = maps[sel], known[sel]
+        T = sd["edges"].shape[-1]
+        gt = torch.zeros(n, K, K, T, dtype=own.dtype, device=own.device)
+        a, b, t = e[:, 0], e[:, 1], e[:, 2]
+        gt[cpos[a], crank[a], crank[b], t] = 1.0
+        gt[cpos[a], crank[b], crank[a], t] = 1.0
+        ii, jj = _sibling_pairs(cpos, crank)
+        pred = sd["edges"][cpos[ii], slot[ii], slot[jj]]
+        out["edges"] = (F.binary_cross_entropy_with_logits(pred, gt[cpos[ii], crank[ii], crank[jj]],
+                                                           reduction="none").sum(-1), shapes_c[ii])  # fmt: skip
+        sym = known & (t > 0)
+        if sym.any():
+            pa = own[a[sym]] @ maps[sym][:, :, :3].transpose(1, 2) + maps[sym][:, None, :, 3]
+            out["sym"] = (point_chamfer(pa, own[b[sym]]), shapes_c[a[sym]])
+        adj = t == 0
+        if adj.any():
+            d2 = (own[a[adj]][:, :, None] - own[b[adj]][:, None]).pow(2).sum(-1)
+            out["adj"] = (d2.flatten(1).min(dim=1).values, shapes_c[a[adj]])
+    leaves = torch.nonzero(batch.leaf[child])[:, 0]
+    if len(leaves):
+        X, c = model.decode_leaf_geometry(gd["children"][cpos[leaves], slot[leaves]],
+                                          sd["children"][cpos[leaves], slot[leaves]])  # fmt: skip
+        parts = batch.part[child[leaves]]
+        err = (X - model.normalize(batch.features[parts])).pow(2).mean((1, 2))
+        out["geometry"] = (err + (c - batch.centers[parts]).pow(2).sum(-1), shapes_c[leaves])
+        vm = batch.vertex_mask[parts]
+        if batch.vertices is not None and vm.any():  # decoded once per batch, in decode()
+            out["vertex_inputs"] = (X[vm], c[vm], parts[vm], shapes_c[leaves][vm])
+    return out

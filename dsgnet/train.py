@@ -1,0 +1,355 @@
+"""Training DSG-Net on shards: deterministic, checkpointed, exactly resumable, multi-process.
+
+A run folder holds:
+
+- ``checkpoint.pt``   model, optimiser, scheduler and step (written atomically)
+- ``config.json``     the network config, the options and the shard set it trained on
+- ``metrics.jsonl``   one JSON object per step: ``step``, ``loss``, every loss term, ``lr``,
+  ``seconds``, ``shapes_per_s``; every ``eval_every`` steps also ``eval_*`` keys
+- ``loss.png``        the loss curve and the held-out reconstruction error
+
+Batches are a pure function of the seed and the step (each epoch a seeded permutation),
+and so is each shape's sampling noise (seeded by seed, step and shape), so a run stopped
+after any checkpoint and resumed continues with the very batches, noise and optimiser
+state the uninterrupted run would have had, and a run over several processes sees the
+same noise as one process.
+
+Multi-GPU / multi-node: start with ``torchrun --nproc-per-node N dsgnet train ...``; every
+process takes an equal share of each global batch and gradients are averaged with
+``torch.distributed`` (gloo on CPU, NCCL on CUDA) before each step.
+"""
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from acapkit.errors import InputError
+from acapkit.fileio import write_atomic
+from dsgnet.data import TreeDataset, collate
+from dsgnet.model import Config, DSGNet
+
+CHECKPOINT = "checkpoint.pt"
+METRICS = "metrics.jsonl"
+
+
+@dataclass
+class Options:
+    """Training options (the CLI's)."""
+
+    steps: int = 1000
+    batch_size: int = 16
+    lr: float = 1e-3
+    lr_decay: float = 0.9  # the paper: x0.9 every 100 steps
+    lr_decay_every: int = 100
+    seed: int = 0
+    device: str = "cpu"
+    vertex_parts: int = 16  # leaves per batch that get the vertex loss (the decode costs ~3 ms each)
+    checkpoint_every: int = 100
+    eval_every: int = 50
+    eval_shapes: int = 8
+    split: str = "train"
+    time_limit: float = 0.0  # seconds; > 0 stops (with a checkpoint) after the step that crosses it
+
+
+def batch_indices(n, batch_size, step, seed):
+    """Dataset indices of the global batch at ``step``: consecutive slices of seeded epoch permutations."""
+    start = step * batch_size
+    out = []
+    while len(out) < batch_size:
+        epoch, offset = divmod(start + len(out), n)
+        perm = np.random.default_rng([seed, epoch]).permutation(n)
+        out.extend(perm[offset : offset + batch_size - len(out)].tolist())
+    return out
+
+
+def pair_items(items):
+    """The cycle's targets: the shapes followed by the shapes rolled by one (B_i = A_{i+1})."""
+    return list(items) + list(items[1:]) + list(items[:1])
+
+
+class Run:
+    """A training run in a folder: build or resume, step, checkpoint, log.
+
+    Parameters
+    ----------
+    shards : str
+    out : str
+    options : Options
+    config : Config or None     network config (ignored when resuming: the checkpoint's)
+    resume : bool               continue from ``out/checkpoint.pt`` when it exists
+    log : callable              one line of text per message (rank 0 only)
+    """
+
+    def __init__(self, shards, out, options, config=None, resume=False, log=print):
+        self.options, self.out = options, str(out)
+        self.rank, self.world = _dist_info()
+        torch.use_deterministic_algorithms(True)  # sorted, not atomic, accumulation: repeatable runs
+        self.log = log if self.rank == 0 else (lambda *_: None)
+        self.device = torch.device(options.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise InputError("--device", "cuda is not available on this machine")
+        self.data = TreeDataset(shards, split=options.split)
+        eval_split = "test" if self.data.shards.split("test") else options.split
+        self.eval_ids = sorted(self.data.shards.split(eval_split))[: options.eval_shapes]
+        if options.batch_size % self.world:
+            raise InputError("--batch-size", f"{options.batch_size} does not split over {self.world} processes")
+        os.makedirs(self.out, exist_ok=True)
+        path = os.path.join(self.out, CHECKPOINT)
+        if resume and os.path.exists(path):
+            self._load(path)
+        else:
+            if os.path.exists(path) and not resume:
+                raise InputError(self.out, "holds a run already; pass --resume to continue it or choose another --out")
+            torch.manual_seed(options.seed)  # the initial weights
+            mean, std = self.data.feature_stats(seed=options.seed)
+            self.config = config or Config()
+            self.model = DSGNet(len(self.data.vocab), self.data.vocab.allowed, self.config, mean, std).to(self.device)
+            self.optimizer = torch.optim.Adam(self.model.parameters(), lr=options.lr)
+            self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, options.lr_decay_every, options.lr_decay)
+            self.step = 0
+            if self.rank == 0:
+                open(os.path.join(self.out, METRICS), "w").close()
+                self._write_config()
+        if self.world > 1:  # every process starts from rank 0's parameters
+            for p in self.model.parameters():
+                torch.distributed.broadcast(p.data, 0)
+
+    # -- state ------------------------------------------------------------------------
+
+    def _write_config(self):
+        info = {"config": self.config.to_json(), "options": vars(self.options),
+                "shards": os.path.abspath(self.data.path),
+                "template_sha256": self.data.shards.template_sha256, "category": self.data.shards.category,
+                "semantics": self.data.shards.semantics, "labels": self.data.vocab.labels}  # fmt: skip
+        text = json.dumps(info, indent=2) + "\n"
+        write_atomic(os.path.join(self.out, "config.json"), lambda fh: fh.write(text))
+
+    def _load(self, path):
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        if state["labels"] != self.data.vocab.labels:
+            raise InputError(path, "was trained on another label set than these shards'")
+        self.config = Config.from_json(state["config"])
+        self.model = DSGNet(len(self.data.vocab), self.data.vocab.allowed, self.config).to(self.device)
+        self.model.load_state_dict(state["model"])
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.options.lr)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, self.options.lr_decay_every,
+                                                         self.options.lr_decay)  # fmt: skip
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step = state["step"]
+        if self.rank == 0:
+            _truncate_metrics(os.path.join(self.out, METRICS), self.step)
+        self.log(f"resumed {self.out} at step {self.step}")
+
+    def save(self):
+        if self.rank != 0:
+            return
+        state = {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                 "scheduler": self.scheduler.state_dict(), "step": self.step,
+                 "config": self.config.to_json(), "labels": self.data.vocab.labels,
+                 "template_sha256": self.data.shards.template_sha256}  # fmt: skip
+        write_atomic(os.path.join(self.out, CHECKPOINT), lambda fh: torch.save(state, fh), mode="wb")
+
+    # -- steps ------------------------------------------------------------------------
+
+    def noise(self, items):
+        """``(B, 2, latent)``: the sampling noise of each shape at this step, from (seed, step, shape)."""
+        latent = self.config.latent
+        rows = [np.random.default_rng([self.options.seed, self.step, self.data.position[it.shape_id]])
+                .standard_normal((2, latent)) for it in items]  # fmt: skip
+        return torch.as_tensor(np.stack(rows), dtype=torch.float32, device=self.device)
+
+    def local_items(self, step):
+        o = self.options
+        size = min(o.batch_size, len(self.data)) if self.world == 1 else o.batch_size
+        idx = batch_indices(len(self.data), size, step, o.seed)
+        share = size // self.world
+        return [self.data[i] for i in idx[self.rank * share : (self.rank + 1) * share]]
+
+    def train_step(self):
+        """One optimiser step; returns the logged record (rank 0's view of the global batch)."""
+        o, t0 = self.options, time.perf_counter()
+        self.model.train()
+        items = self.local_items(self.step)
+        seed = [o.seed, self.step, self.rank]
+        batch = collate(items, o.vertex_parts // self.world, seed=seed, device=self.device)
+        pair = collate(pair_items(items), o.vertex_parts // self.world, seed=seed + [1], device=self.device) \
+            if self.config.cycle and len(items) > 1 else None  # fmt: skip
+        out = self.model(batch, pair, noise=self.noise(items))
+        if not torch.isfinite(out["loss"]):
+            raise FloatingPointError(f"step {self.step + 1}: the loss is {out['loss'].item()}; lower --lr")
+        self.optimizer.zero_grad(set_to_none=False)
+        out["loss"].backward()
+        terms = {k: v.item() for k, v in out["terms"].items()}
+        if self.world > 1:
+            _average_gradients(self.model)
+            terms = _average_scalars(terms)
+        self.optimizer.step()
+        lr = self.scheduler.get_last_lr()[0]
+        self.scheduler.step()
+        self.step += 1
+        seconds = time.perf_counter() - t0
+        w = self.config.weights
+        record = {"step": self.step, "loss": sum(w[k] * v for k, v in terms.items()), **terms, "lr": lr,
+                  "seconds": seconds, "shapes_per_s": len(items) * self.world / seconds}  # fmt: skip
+        return record
+
+    @torch.no_grad()
+    def evaluate(self):
+        """Held-out reconstruction (teacher-forced, codes = means): geometry and vertex error."""
+        self.model.eval()
+        items = [self.data.shards.get(i) for i in self.eval_ids]
+        from dsgnet.data import shape_item
+
+        items = [shape_item(r, self.data.vocab) for r in items]
+        batch = collate(items, None, device=self.device)
+        out = self.model(batch)
+        v = out["shape_terms"]["vertex"].sum() / max(1, len(batch.centers))
+        return {"eval_geometry": out["terms"]["geometry"].item(), "eval_box": out["terms"]["box"].item(),
+                "eval_vertex_rms": torch.sqrt(v).item()}  # fmt: skip
+
+    def train(self, progress=None):
+        o = self.options
+        metrics = open(os.path.join(self.out, METRICS), "a") if self.rank == 0 else None
+        start = time.monotonic()
+        try:
+            while self.step < o.steps:
+                record = self.train_step()
+                if o.eval_every and (self.step % o.eval_every == 0 or self.step == o.steps) and self.rank == 0:
+                    record.update(self.evaluate())
+                if metrics:
+                    metrics.write(json.dumps(record) + "\n")
+                    metrics.flush()
+                if progress:
+                    progress(record)
+                out_of_time = o.time_limit > 0 and _agree(time.monotonic() - start > o.time_limit, self.world)
+                if self.step % o.checkpoint_every == 0 or self.step == o.steps or out_of_time:
+                    self.save()
+                if out_of_time:
+                    self.log(f"time limit reached after step {self.step}")
+                    break
+        finally:
+            if metrics:
+                metrics.close()
+        if self.rank == 0:
+            plot_metrics(os.path.join(self.out, METRICS), os.path.join(self.out, "loss.png"))
+        return read_metrics(os.path.join(self.out, METRICS))
+
+
+# -- distributed ----------------------------------------------------------------------------
+
+
+def _dist_info():
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def init_distributed(device):
+    """Join the process group torchrun describes (no-op when not started by torchrun)."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or torch.distributed.is_initialized():
+        return
+    backend = "nccl" if str(device).startswith("cuda") else "gloo"
+    torch.distributed.init_process_group(backend)
+    if backend == "nccl":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def _agree(flag, world):
+    """Rank 0's decision, on every rank (so all stop at the same step)."""
+    if world == 1:
+        return flag
+    t = torch.tensor([float(flag)])
+    torch.distributed.broadcast(t, 0)
+    return bool(t.item())
+
+
+def _average_gradients(model):
+    world = torch.distributed.get_world_size()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    torch.distributed.all_reduce(flat)
+    flat /= world
+    offset = 0
+    for g in grads:
+        g.copy_(flat[offset : offset + g.numel()].view_as(g))
+        offset += g.numel()
+
+
+def _average_scalars(values):
+    keys = sorted(values)
+    t = torch.tensor([values[k] for k in keys], dtype=torch.float64)
+    torch.distributed.all_reduce(t)
+    t /= torch.distributed.get_world_size()
+    return dict(zip(keys, t.tolist()))
+
+
+# -- metrics files --------------------------------------------------------------------------
+
+
+def read_metrics(path):
+    """The records of a ``metrics.jsonl`` (a truncated last line is skipped)."""
+    records = []
+    with open(path) as f:
+        for line in f:
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+    return records
+
+
+def _truncate_metrics(path, step):
+    """Keep the records up to ``step``: a resumed run rewrites what came after its checkpoint."""
+    if not os.path.exists(path):
+        return
+    kept = [r for r in read_metrics(path) if r["step"] <= step]
+    text = "".join(json.dumps(r) + "\n" for r in kept)
+    write_atomic(path, lambda fh: fh.write(text))
+
+
+def plot_metrics(path, png):
+    """The loss curve (log scale, smoothed) and the held-out reconstruction error, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = read_metrics(path)
+    if not records:
+        return
+    steps = np.array([r["step"] for r in records])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    ax = axes[0]
+    for key in ("loss", "geometry", "box", "vertex", "cycle_recon"):
+        values = np.array([r.get(key, math.nan) for r in records], dtype=float)
+        if np.isfinite(values).any():
+            ax.plot(steps, values, alpha=0.25, lw=0.8)
+            ax.plot(steps, _smooth(values), label=key, color=ax.lines[-1].get_color())
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_title("training loss terms (unweighted; loss = weighted sum)")
+    ax.legend(fontsize=8)
+    ev = [(r["step"], r["eval_vertex_rms"]) for r in records if "eval_vertex_rms" in r]
+    ax = axes[1]
+    if ev:
+        ax.plot(*zip(*ev), marker="o")
+    ax.set_xlabel("step")
+    ax.set_title("held-out reconstruction: RMS vertex error")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def _smooth(values, window=20):
+    out = np.empty_like(values)
+    for i in range(len(values)):
+        chunk = values[max(0, i - window + 1) : i + 1]
+        chunk = chunk[np.isfinite(chunk)]
+        out[i] = chunk.mean() if len(chunk) else math.nan
+    return out

@@ -1,0 +1,148 @@
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from acapkit.errors import InputError
+from acapkit.shards import open_shards
+from dsgnet import reference
+from dsgnet.data import TreeDataset, collate, shape_item
+from dsgnet.model import Config, DSGNet
+from dsgnet.modules import grid_pooling
+from dsgnet.train import pair_items
+
+
+@pytest.fixture(scope="module")
+def data(synchair_shards):
+    return TreeDataset(synchair_shards, split=None)
+
+
+def make_model(data, **config):
+    torch.manual_seed(0)
+    mean, std = data.feature_stats()
+    return DSGNet(len(data.vocab), data.vocab.allowed, Config(**config), mean, std)
+
+
+def gradients(model):
+    return {n: p.grad.detach().clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+def test_collate_sorts_nodes_by_depth_and_keeps_each_tree(data):
+    items = [data[i] for i in range(len(data))]
+    b = collate(items)
+    assert b.n_nodes == sum(it.n_nodes for it in items)
+    assert b.levels[0] == (0, len(items)) and b.levels[-1][1] == b.n_nodes
+    for d, (lo, hi) in enumerate(b.levels[1:], start=1):
+        parents = b.parent[lo:hi]
+        assert ((parents >= b.levels[d - 1][0]) & (parents < b.levels[d - 1][1])).all()
+        assert (b.shape[lo:hi] == b.shape[parents]).all()
+    assert (b.leaf == (b.part >= 0)).all()
+    # each shape's features land where its leaves point
+    for s, it in enumerate(items):
+        rows = torch.nonzero((b.shape == s) & b.leaf)[:, 0]
+        assert len(rows) == len(it.centers)
+    # relations join siblings only
+    assert (b.parent[b.edges[:, 0]] == b.parent[b.edges[:, 1]]).all()
+
+
+@pytest.mark.parametrize("edges", [True, False])
+def test_batched_path_matches_the_per_shape_reference(data, edges):
+    """Losses and gradients of the level-by-level batch equal the node-by-node recursion."""
+    model = make_model(data, edges=edges)
+    items = [data[i] for i in range(len(data))]
+    out = model(collate(items))
+    out["loss"].backward()
+    batched = gradients(model)
+    model.zero_grad()
+    ref = reference.shape_losses(model, items)
+    ref["loss"].backward()
+    walked = gradients(model)
+    for name, value in ref["terms"].items():
+        np.testing.assert_allclose(out["terms"][name].item(), value.item(), rtol=1e-5, atol=1e-7, err_msg=name)
+    assert batched.keys() == walked.keys()
+    for name in walked:
+        scale = walked[name].abs().max().item()
+        assert (batched[name] - walked[name]).abs().max().item() <= 1e-5 * scale + 1e-8, name
+    assert out["terms"]["vertex"] > 0 and out["terms"]["geometry"] > 0
+    assert (out["terms"]["edges"] > 0) == edges
+
+
+def test_cycle_terms_reach_both_encoders(data):
+    model = make_model(data)
+    items = [data[i] for i in range(len(data))]
+    noise = torch.randn(len(items), 2, model.config.latent)
+    out = model(collate(items), collate(pair_items(items)), noise=noise)
+    assert out["terms"]["cycle_code"] > 0 and out["terms"]["cycle_recon"] > 0
+    (out["terms"]["cycle_code"]).backward()
+    grads = gradients(model)
+    # the code term flows back through the re-encoded C into the decoders that made it
+    for module in ("part_decoder.", "geom_decoder.", "struct_decoder.labels"):
+        assert any(n.startswith(module) and g.abs().sum() > 0 for n, g in grads.items()), module
+
+
+def test_noise_changes_codes_and_no_noise_is_the_mean(data):
+    model = make_model(data)
+    b = collate([data[0], data[1]])
+    a, again = model(b)["loss"], model(b)["loss"]
+    assert a == again
+    noisy = model(b, noise=torch.randn(2, 2, model.config.latent))["loss"]
+    assert noisy != a
+
+
+def test_pooling_interpolates_linear_fields_exactly():
+    from acapkit.template import box_mesh, get_template
+
+    down, up = grid_pooling()
+    fine = torch.as_tensor(get_template().vertices)
+    coarse = torch.as_tensor(box_mesh(15)[0])
+    assert torch.allclose(torch.sparse.mm(up, coarse), fine, atol=1e-12)
+    ones = torch.ones(fine.shape[0], 1, dtype=torch.float64)
+    assert torch.allclose(torch.sparse.mm(down, ones), torch.ones(coarse.shape[0], 1, dtype=torch.float64))
+
+
+# -- bad input, caught before training ----------------------------------------------------
+
+
+def copy_shards(src, dst):
+    shutil.copytree(src, dst)
+    return os.path.join(dst, "manifest.json")
+
+
+def edit_manifest(path, change):
+    manifest = json.load(open(path))
+    change(manifest)
+    json.dump(manifest, open(path, "w"))
+
+
+def test_other_template_or_newer_format_is_refused(synchair_shards, tmp_path):
+    m = copy_shards(synchair_shards, tmp_path / "a")
+    edit_manifest(m, lambda d: d.update(template_sha256="0" * 64))
+    with pytest.raises(InputError, match="template"):
+        TreeDataset(str(tmp_path / "a"))
+    m = copy_shards(synchair_shards, tmp_path / "b")
+    edit_manifest(m, lambda d: d.update(format_version="2.0"))
+    with pytest.raises(InputError, match="newer"):
+        TreeDataset(str(tmp_path / "b"))
+
+
+def test_empty_split_is_refused(synchair_shards, tmp_path):
+    m = copy_shards(synchair_shards, tmp_path / "c")
+    edit_manifest(m, lambda d: d.update(split={k: "train" for k in d["split"]}))
+    with pytest.raises(InputError, match="'test' split is empty"):
+        TreeDataset(str(tmp_path / "c"), split="test")
+
+
+def test_too_many_children_and_unknown_labels_are_refused(data):
+    rec = open_shards(data.path).get(data.ids[0], features=False, vertices=False)
+    tree = json.loads(json.dumps(rec.tree))
+    base = next(c for c in tree["children"] if c.get("children"))
+    base["children"] = base["children"] * 11
+    rec.tree = tree
+    with pytest.raises(InputError, match=f"shape {rec.shape_id}: .* children; the model takes at most 10"):
+        shape_item(rec, data.vocab)
+    rec.tree = {**open_shards(data.path).get(data.ids[0], features=False, vertices=False).tree, "label": "sofa"}
+    with pytest.raises(InputError, match="labels outside the semantics"):
+        shape_item(rec, data.vocab)

@@ -1,0 +1,135 @@
+import json
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+from click.testing import CliRunner
+
+from dsgnet.cli import main
+from dsgnet.data import collate
+from dsgnet.model import Config
+from dsgnet.train import Options, Run, batch_indices, read_metrics
+
+FAST = dict(batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8)
+
+
+def small(**switches):
+    """A narrow network: the tests check the machinery, not the capacity."""
+    return Config(feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(8, 4), **switches)
+
+
+def losses(run_dir):
+    return [r["loss"] for r in read_metrics(os.path.join(run_dir, "metrics.jsonl"))]
+
+
+def test_batches_are_a_function_of_seed_and_step():
+    a = [batch_indices(10, 4, s, seed=3) for s in range(5)]
+    assert a == [batch_indices(10, 4, s, seed=3) for s in range(5)]
+    first_epoch = sum(a[:2], []) + a[2][:2]
+    assert sorted(first_epoch) == list(range(10))  # each epoch visits every shape once
+    assert a != [batch_indices(10, 4, s, seed=4) for s in range(5)]
+
+
+def test_stopped_and_resumed_run_ends_like_an_uninterrupted_one(synchair_shards, tmp_path):
+    straight = Run(synchair_shards, tmp_path / "a", Options(steps=3, **FAST), small(), log=lambda *_: None)
+    straight.train()
+    Run(synchair_shards, tmp_path / "b", Options(steps=2, **FAST), small(), log=lambda *_: None).train()
+    resumed = Run(synchair_shards, tmp_path / "b", Options(steps=3, **FAST), resume=True, log=lambda *_: None)
+    assert resumed.step == 2
+    resumed.train()
+    assert len(losses(tmp_path / "b")) == 3
+    assert losses(tmp_path / "a") == losses(tmp_path / "b")
+    for (name, p), q in zip(straight.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(p, q), name
+    assert os.path.exists(tmp_path / "b" / "loss.png")
+
+
+def test_loss_falls_on_a_tiny_set(synchair_shards, tmp_path):
+    options = Options(steps=15, lr=3e-3, batch_size=2, eval_every=0, checkpoint_every=15, vertex_parts=4)
+    run = Run(synchair_shards, tmp_path / "r", options, small(cycle=False), log=lambda *_: None)
+    batch = collate([run.data[i] for i in range(len(run.data))])
+    with torch.no_grad():
+        before = run.model(batch)["terms"]
+    run.train()
+    with torch.no_grad():
+        after = run.model(batch)["terms"]
+    for name in ("box", "vertex"):
+        assert after[name] < 0.7 * before[name], name
+    for name in ("exists", "label", "edges", "geometry"):
+        assert after[name] < before[name], name
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _worker(rank, world, port, shards, out, result):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
+    torch.set_num_threads(1)
+    try:
+        run = Run(shards, out, Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000),
+                  small(cycle=False), log=lambda *_: None)  # fmt: skip
+        run.train()
+        if rank == 0:
+            result.put([p.detach().numpy() for p in run.model.parameters()])
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
+    """Each process takes half of every batch; averaged gradients give the single-process run."""
+    ctx = mp.get_context("spawn")
+    result = ctx.Queue()
+    procs = [ctx.Process(target=_worker, args=(r, 2, _free_port() if r == 0 else None, synchair_shards,
+                                               str(tmp_path / "ddp"), result)) for r in range(2)]  # fmt: skip
+    port = procs[0]._args[2]
+    procs[1]._args = (1, 2, port, synchair_shards, str(tmp_path / "ddp"), result)
+    for p in procs:
+        p.start()
+    params = result.get(timeout=300)
+    for p in procs:
+        p.join(timeout=60)
+        assert p.exitcode == 0
+    torch.set_num_threads(1)
+    options = Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000)
+    single = Run(synchair_shards, tmp_path / "one", options, small(cycle=False), log=lambda *_: None)
+    single.train()
+    np.testing.assert_allclose(losses(tmp_path / "ddp"), losses(tmp_path / "one"), rtol=1e-5)
+    for a, b in zip(params, single.model.parameters()):
+        np.testing.assert_allclose(a, b.detach().numpy(), rtol=0, atol=1e-4)  # Adam: 3e-3 per 3 steps
+
+
+def test_cli_train_writes_the_run_and_refuses_to_overwrite(synchair_shards, tmp_path):
+    out = str(tmp_path / "run")
+    args = ["train", synchair_shards, "--out", out, "--steps", "2", "--batch-size", "2", "--eval-every", "2"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert "shapes/s" in res.output and "held-out RMS vertex error" in res.output
+    records = read_metrics(os.path.join(out, "metrics.jsonl"))
+    assert [r["step"] for r in records] == [1, 2] and all(np.isfinite(r["loss"]) for r in records)
+    assert {"geometry", "vertex", "cycle_code", "kl_s", "eval_vertex_rms"} <= set(records[-1])
+    assert json.load(open(os.path.join(out, "config.json")))["config"]["cycle"] is True
+    for name in ("checkpoint.pt", "loss.png"):
+        assert os.path.exists(os.path.join(out, name))
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 1 and "pass --resume" in res.output
+    res = CliRunner().invoke(main, ["train", str(tmp_path / "nothing"), "--out", out + "2"])
+    assert res.exit_code == 1 and "nothing: no such folder" in res.output and "Traceback" not in res.output
+
+
+@pytest.mark.parametrize("flag", ["--no-cycle", "--no-edges"])
+def test_cli_ablation_switches(synchair_shards, tmp_path, flag):
+    out = str(tmp_path / "run")
+    res = CliRunner().invoke(main, ["train", synchair_shards, "--out", out, "--steps", "1", "--batch-size", "2",
+                                    "--eval-every", "0", flag, "-q"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert res.output == ""
+    rec = read_metrics(os.path.join(out, "metrics.jsonl"))[0]
+    assert ("cycle_code" in rec) == (flag != "--no-cycle")
+    assert (rec["edges"] > 0) == (flag != "--no-edges")
