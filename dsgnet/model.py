@@ -162,7 +162,8 @@ class DSGNet(nn.Module):
             leaves = torch.nonzero(batch.leaf[lo:hi])[:, 0]
             if len(leaves):
                 parts = batch.part[lo + leaves]
-                g = g.index_put((leaves,), self.part_encoder(features[parts], centers[parts], s[leaves]))
+                f_g = self.part_encoder(features.index_select(0, parts), centers.index_select(0, parts), s[leaves])
+                g = g.index_put((leaves,), f_g)
             if d + 1 < batch.depth:
                 clo, chi = batch.levels[d + 1]
                 parent = batch.parent[clo:chi] - lo
@@ -216,7 +217,7 @@ class DSGNet(nn.Module):
             for name, (values, shapes) in level.items():
                 add(name, values, shapes)
             trace.append({"inner": inner, "cpos": cpos, "slot": slot, "sd": sd, "clo": clo, "chi": chi})
-            fs, fg = sd["children"][cpos, slot], gd["children"][cpos, slot]
+            fs, fg = _pick(sd["children"], cpos, slot), _pick(gd["children"], cpos, slot)
         jobs = [v for v in vertex_inputs if v is not None]
         if jobs:  # one differentiable ACAP decode for the whole batch
             X, c, parts, shapes = (torch.cat(x) for x in zip(*jobs))
@@ -305,11 +306,11 @@ class DSGNet(nn.Module):
             child = torch.arange(tr["clo"], tr["chi"], device=cpos.device)
             leaves = torch.nonzero(batch.leaf[child])[:, 0]
             if len(leaves):
-                Xl, cl = self.decode_leaf_geometry(gd["children"][cpos[leaves], slot[leaves]],
-                                                   sd["children"][cpos[leaves], slot[leaves]])  # fmt: skip
+                Xl, cl = self.decode_leaf_geometry(_pick(gd["children"], cpos[leaves], slot[leaves]),
+                                                   _pick(sd["children"], cpos[leaves], slot[leaves]))  # fmt: skip
                 parts = batch.part[child[leaves]]
                 X, c = X.index_put((parts,), Xl), c.index_put((parts,), cl)
-            fg = gd["children"][cpos, slot]
+            fg = _pick(gd["children"], cpos, slot)
         return X, c
 
     def traced_structure(self, batch, trace):
@@ -325,7 +326,7 @@ class DSGNet(nn.Module):
             sd, cpos, slot, clo, chi = tr["sd"], tr["cpos"], tr["slot"], tr["clo"], tr["chi"]
             child = torch.arange(clo, chi, device=cpos.device)
             parent_label = batch.label[batch.parent[child]]
-            logits = _masked_labels(sd["labels"][cpos, slot], self.allowed[parent_label])
+            logits = _masked_labels(_pick(sd["labels"], cpos, slot), self.allowed[parent_label])
             inst = F.one_hot(batch.instance[child].clamp(max=K - 1), K).to(logits.dtype)
             codes.append(torch.cat([torch.softmax(logits, dim=-1), inst], dim=-1))
             ii, jj = _sibling_pairs(cpos, batch.rank[child])
@@ -387,6 +388,15 @@ class DSGNet(nn.Module):
 # -- helpers shared with the reference path -------------------------------------------------
 
 
+def _pick(x, parent, slot):
+    """``x[parent, slot]`` for ``(n, K, ...)`` slot tensors, as one ``index_select``.
+
+    (Advanced indexing backpropagates through an accumulating ``index_put``, which
+    deterministic mode serialises; ``index_select`` backpropagates through ``index_add``.)
+    """
+    return x.flatten(0, 1).index_select(0, parent * x.shape[1] + slot)
+
+
 def _level_edges(edges, clo, chi):
     """The relations among rows ``clo:chi``, re-indexed from 0."""
     sel = (edges[:, 0] >= clo) & (edges[:, 0] < chi)
@@ -439,11 +449,11 @@ def _level_losses(model, batch, sd, gd, pts, gt_points, child, cpos, crank, slot
     target[cpos, slot] = 1.0
     out["exists"] = (F.binary_cross_entropy_with_logits(sd["exists"], target, reduction="none").sum(1),
                      batch.shape[parent_rows])  # fmt: skip
-    logits = _masked_labels(sd["labels"][cpos, slot], model.allowed[batch.label[parent_rows][cpos]])
+    logits = _masked_labels(_pick(sd["labels"], cpos, slot), model.allowed[batch.label[parent_rows][cpos]])
     out["label"] = (F.cross_entropy(logits, batch.label[child], reduction="none"), shapes_c)
-    out["leaf"] = (F.binary_cross_entropy_with_logits(sd["leaf"][cpos, slot], batch.leaf[child].to(logits.dtype),
-                                                      reduction="none"), shapes_c)  # fmt: skip
-    own = pts[cpos, slot]  # (nc, 26, 3) the matched boxes
+    leaf = batch.leaf[child].to(logits.dtype)
+    out["leaf"] = (F.binary_cross_entropy_with_logits(_pick(sd["leaf"], cpos, slot), leaf, reduction="none"), shapes_c)
+    own = _pick(pts, cpos, slot)  # (nc, 26, 3) the matched boxes
     out["box"] = (point_chamfer(own, gt_points[child]), shapes_c)
     if model.config.edges:
         e = _level_edges(batch.edges, clo, chi)
@@ -469,8 +479,8 @@ def _level_losses(model, batch, sd, gd, pts, gt_points, child, cpos, crank, slot
             out["adj"] = (d2.flatten(1).min(dim=1).values, shapes_c[a[adj]])
     leaves = torch.nonzero(batch.leaf[child])[:, 0]
     if len(leaves):
-        X, c = model.decode_leaf_geometry(gd["children"][cpos[leaves], slot[leaves]],
-                                          sd["children"][cpos[leaves], slot[leaves]])  # fmt: skip
+        X, c = model.decode_leaf_geometry(_pick(gd["children"], cpos[leaves], slot[leaves]),
+                                          _pick(sd["children"], cpos[leaves], slot[leaves]))  # fmt: skip
         parts = batch.part[child[leaves]]
         err = (X - model.normalize(batch.features[parts])).pow(2).mean((1, 2))
         out["geometry"] = (err + (c - batch.centers[parts]).pow(2).sum(-1), shapes_c[leaves])

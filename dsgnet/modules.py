@@ -181,7 +181,7 @@ def message_pass(h, edges, op, n_types):
     if len(edges) == 0:
         return out
     kind = F.one_hot(edges[:, 2], n_types).to(h.dtype)
-    msg = act(op(torch.cat([h[edges[:, 0]], h[edges[:, 1]], kind], dim=-1)))
+    msg = act(op(torch.cat([h.index_select(0, edges[:, 0]), h.index_select(0, edges[:, 1]), kind], dim=-1)))
     index = edges[:, 1:2].expand(-1, msg.shape[1])
     return out.scatter_reduce(0, index, msg, reduce="amax", include_self=False)
 

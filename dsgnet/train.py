@@ -220,7 +220,8 @@ class Run:
         try:
             while self.step < o.steps:
                 record = self.train_step()
-                if o.eval_every and (self.step % o.eval_every == 0 or self.step == o.steps) and self.rank == 0:
+                due = self.step % o.eval_every == 0 or self.step in (1, o.steps) if o.eval_every else False
+                if due and self.rank == 0:
                     record.update(self.evaluate())
                 if metrics:
                     metrics.write(json.dumps(record) + "\n")
