@@ -150,5 +150,40 @@ def _train_summary(records, out, seconds, steps_run):
     click.echo(f"run folder: {out} (checkpoint.pt, metrics.jsonl, {os.path.join(out, 'loss.png')})")
 
 
+@main.command()
+@click.option("--out", "out_dir", default="demo", show_default=True, type=click.Path(file_okay=False),
+              help="Folder for everything the demo makes.")
+@click.option("--steps", default=60, show_default=True, help="Training steps (about 2 s each on 2 cores).")
+@click.option("--workers", default=2, show_default=True, help="Processes for SynChair and preprocessing.")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing.")
+def demo(out_dir, steps, workers, quiet):
+    """The main job end to end on a small built-in default (a few minutes on 2 cores).
+
+    \b
+    1. the geometry core on a demo part, OUT/part/;
+    2. six SynChair shapes (OUT/synchair/) preprocessed into shards (OUT/shards/), one
+       decoded back (OUT/decoded/) and all six drawn from their features (OUT/shapes.png);
+    3. a short DSG-Net training run on them (OUT/run/: checkpoint, metrics.jsonl, loss.png);
+    4. reconstructed, generated, mixed (structure of one shape, geometry of another) and
+       interpolated shapes: meshes, GLB, tree JSON and a picture each in
+       OUT/reconstruct/, OUT/generate/, OUT/mix/, OUT/interpolate/.
+
+    Sixty steps on six shapes make a model that has begun to learn, not a good one:
+    train longer on more shapes (`acapkit synchair`, `acapkit preprocess`,
+    `dsgnet train`) for that.
+    """
+    from acapkit.errors import InputError
+    from dsgnet.demo import run_demo
+
+    try:
+        run_demo(out_dir, steps=steps, workers=workers, log=(lambda _m: None) if quiet else click.echo)
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from None
+    except OSError as exc:
+        raise click.ClickException(f"{exc.filename or out_dir}: cannot write ({exc.strerror})") from None
+
+
+import dsgnet.cli_apps  # noqa: E402, F401  (registers reconstruct, generate, ..., evaluate)
+
 if __name__ == "__main__":  # torchrun --nproc-per-node N -m dsgnet.cli train ...
     main()

@@ -237,8 +237,8 @@ class DSGNet(nn.Module):
 
         A slot is a child when its existence logit is positive; its label is the best
         allowed one; it is a leaf when its leaf logit is positive, when it has no
-        existing children, at ``max_depth``, or once the shape has ``max_parts`` leaves (an
-        untrained model would grow trees without end). Leaves decode their ACAP feature and
+        existing children, or at ``max_depth``; once a shape has ``max_parts`` leaves, no
+        more children are added (an untrained model would grow trees without end). Leaves decode their ACAP feature and
         centre with Dec_PG; relations are the positive relation logits among existing
         siblings.
 
@@ -251,10 +251,9 @@ class DSGNet(nn.Module):
         shapes = []
         for b in range(len(z_s)):
             fs, fg = act(self.struct_root(z_s[b : b + 1])), act(self.geom_root(z_g[b : b + 1]))
-            parts = []
+            parts = []  # (geometry, structure) features of the leaves, decoded in one call
             root = self._decode_node(fs, fg, root_label, 0, (max_depth, max_parts), parts)
-            X = torch.cat([p[0] for p in parts]) if parts else z_s.new_zeros(0, 5402, 9)
-            c = torch.cat([p[1] for p in parts]) if parts else z_s.new_zeros(0, 3)
+            X, c = self.decode_leaf_geometry(torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]))
             shapes.append({"root": root, "features": self.denormalize(X).cpu().numpy(), "centers": c.cpu().numpy()})
         return shapes
 
@@ -268,9 +267,12 @@ class DSGNet(nn.Module):
             alive = torch.nonzero(sd["exists"][0] > 0)[:, 0].tolist()
             labels = _masked_labels(sd["labels"][0], self.allowed[label]).argmax(-1)
             for k in alive:
-                is_leaf = bool(sd["leaf"][0, k] > 0) or depth + 1 >= max_depth or len(parts) >= max_parts
+                if len(parts) >= max_parts:  # the remaining slots are dropped
+                    break
+                is_leaf = bool(sd["leaf"][0, k] > 0) or depth + 1 >= max_depth
                 node["children"].append(self._decode_node(sd["children"][:, k], gd["children"][:, k], int(labels[k]),
                                                           depth + 1, limits, parts, is_leaf))  # fmt: skip
+            alive = alive[: len(node["children"])]
             if self.config.edges:
                 for a in range(len(alive)):
                     for b in range(a + 1, len(alive)):
@@ -278,9 +280,8 @@ class DSGNet(nn.Module):
                             node["edges"].append((a, b, t))
         if not node["children"]:
             node["edges"] = []
-            X, c = self.decode_leaf_geometry(fg, fs)
             node["part"] = len(parts)
-            parts.append((X, c))
+            parts.append((fg, fs))
         return node
 
     @torch.no_grad()

@@ -92,7 +92,9 @@ def _print_summary(s, out_dir):
 @click.option("--workers", type=int, default=2, show_default=True, help="Processes for SynChair and preprocessing.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 def demo(out_dir, workers, quiet):
-    """Run the main job end to end on a small built-in default (about a minute).
+    """The geometry half of the main job on a small built-in default (about a minute, no torch).
+
+    `dsgnet demo` runs all of it: this, then training and generated shapes.
 
     1. the geometry core on a demo part (a curved chair leg on the template): OBB, ACAP
        encode and decode, OUT/part/demo.png;

@@ -1,8 +1,8 @@
 """The quick-start job, end to end on a small built-in default.
 
 geometry core on a demo part -> a SynChair subset -> preprocess into shards -> one
-shape decoded back from its shards, with pictures. It grows with the toolkit (training
-and generation come next).
+shape decoded back from its shards, with pictures. ``dsgnet.demo`` continues it with
+training and generated shapes (torch lives above this layer).
 """
 
 import os

@@ -1,0 +1,46 @@
+"""The main job, end to end, on a small built-in default (the README's quick start).
+
+A SynChair subset -> shards (``pipelines.quickstart``: also the geometry core's demo part
+and the shapes decoded back from the shards) -> a short DSG-Net training run -> shapes
+reconstructed, generated, mixed (structure of one, geometry of another) and
+interpolated, with pictures.
+"""
+
+import os
+
+from dsgnet.apps import execute, plan_generate, plan_interpolate, plan_mix, plan_reconstruct
+from dsgnet.model import Config
+from dsgnet.runs import load_run
+from dsgnet.train import Options, Run
+from pipelines.quickstart import run_quickstart
+
+
+def run_demo(out_dir, steps=60, workers=2, log=print):
+    """Run the chain into ``out_dir``; returns the paths of the pictures (a dict)."""
+    made = run_quickstart(out_dir, workers=workers, log=log)
+    shard_dir = os.path.join(out_dir, "shards")
+    run_dir = os.path.join(out_dir, "run")
+    options = Options(steps=steps, batch_size=16, eval_every=max(1, steps // 4), checkpoint_every=steps, split="train")
+    run = Run(shard_dir, run_dir, options, Config(), resume=True, log=lambda *_: None)
+    records = run.train()
+    ev = [r for r in records if "eval_vertex_rms" in r]
+    log(f"training: {run.step} steps on {len(run.data)} shapes -> {run_dir} (loss {records[0]['loss']:.0f} -> "
+        f"{records[-1]['loss']:.0f}; held-out RMS vertex error {ev[0]['eval_vertex_rms']:.3f} -> "
+        f"{ev[-1]['eval_vertex_rms']:.3f}; curve {os.path.join(run_dir, 'loss.png')})")  # fmt: skip
+
+    loaded = load_run(run_dir)
+    ids = sorted(loaded.shards.ids)
+    a, b = ids[0], ids[-1]
+    plans = {
+        "reconstruct": plan_reconstruct(loaded, ids[:3]),
+        "generate": plan_generate(loaded, 6, seed=0),
+        "mix": plan_mix(loaded, a, b),
+        "interpolate": plan_interpolate(loaded, a, b, mode="joint", steps=4),
+    }
+    pictures = {}
+    for name, plan in plans.items():
+        folder = os.path.join(out_dir, name)
+        execute(loaded, plan, folder)
+        pictures[name] = os.path.join(folder, f"{plan.command}.png")
+        log(f"{name}: {len(plan.items)} shapes -> {folder} ({pictures[name]})")
+    return {"quickstart": made, "run": run_dir, "pictures": pictures}

@@ -1,0 +1,311 @@
+"""The paper's benchmarks on a trained run: disentangled reconstruction, reconstruction, generation.
+
+Conventions (:mod:`acapkit.metrics`, ``docs/metrics.md``): shapes are compared on
+``points`` (default 2048) points sampled uniformly by area over the union of their part
+meshes; **CD** is the mean of the two directions' mean *squared* nearest-neighbour
+distances, printed x 1e3 as the paper does; **EMD** is the mean Euclidean distance of the
+exact optimal matching, printed x 1e2; **HIS** is the tree distance of
+:mod:`acapkit.treedist` over the ground-truth tree's size (0 is a perfect tree; the paper
+parses point clouds into trees with a segmentation network, we compare the decoded tree
+itself). Codes of stored shapes are their posterior means.
+
+- ``synchair-mix`` (Table 2): for pairs ``(A, B)`` of test shapes with other structures
+  and other geometries, decode ``(S_A, G_B)`` and compare it with SynChair's generator
+  output for A's structure and B's geometry; the tree with A's tree.
+- ``reconstruction`` (Table 1): decode each test shape's own codes; the ground truth is
+  the stored registered part meshes (the shape as the network was given it).
+- ``generation``: ``n`` samples of ``z_s, z_g ~ N(0, I)`` against the test shapes:
+  coverage and quality (StructureNet's, lower is better) under CD and under HIS.
+
+A decode with no parts has no points: it is counted (``empty``) and left out of the means.
+``limits`` are the decoded trees' ``(max_parts, max_depth)``; ``workers`` run EMD in
+processes and coverage / quality in threads.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from acapkit import metrics
+from acapkit.errors import InputError
+from acapkit.template import get_template
+from acapkit.treedist import tree_score
+from dsgnet.apps import decoded_geometry, synchair_pair, synchair_truth
+from dsgnet.runs import seeded_normal
+
+BENCHMARKS = ("synchair-mix", "reconstruction", "generation")
+POINTS = 2048
+CD_SCALE, EMD_SCALE = 1e3, 1e2
+
+
+@dataclass
+class Result:
+    """One run's figures on one benchmark.
+
+    Attributes
+    ----------
+    run, path, switches : str
+    step : int
+    figures : dict          name -> value (CD and EMD unscaled; see :func:`table_rows`)
+    shapes : list of dict   per evaluated shape or pair
+    seconds : float
+    """
+
+    run: str
+    path: str
+    switches: str
+    step: int
+    figures: dict
+    shapes: list = field(default_factory=list)
+    seconds: float = 0.0
+
+    def to_json(self):
+        return {"run": self.run, "path": self.path, "switches": self.switches, "step": self.step,
+                "figures": self.figures, "seconds": self.seconds, "shapes": self.shapes}  # fmt: skip
+
+
+def shape_points(geometry, count=POINTS, seed=0):
+    """``(count, 3)`` area-uniform points over a :class:`~dsgnet.apps.ShapeGeometry`, or None without parts."""
+    if geometry.n_parts == 0:
+        return None
+    faces = get_template().faces
+    return metrics.sample_shape([(v, faces) for v in geometry.vertices], count, seed=seed)
+
+
+def stored_points(run, shape_id, count=POINTS, seed=0):
+    """Points on a stored shape's registered part meshes ``(count, 3)``."""
+    rec = run.shards.get(shape_id, features=False)
+    faces = get_template().faces
+    return metrics.sample_shape([(v, faces) for v in rec.vertices.astype(np.float64)], count, seed=seed)
+
+
+def compare(pred_points, true_points, pred_tree, true_tree):
+    """CD and HIS of one prediction (CD None for an empty prediction); EMD comes from :func:`add_emd`."""
+    out = {"his": tree_score(true_tree, pred_tree), "emd": None}
+    out["cd"] = None if pred_points is None else metrics.chamfer(pred_points, true_points)
+    return out
+
+
+def _emd_job(pair):
+    return metrics.emd(*pair)
+
+
+def add_emd(rows, clouds, workers=1):
+    """Fill ``rows[k]["emd"]`` from ``clouds[k] = (pred, truth)`` (pred None: left None).
+
+    Exact EMD is a dense assignment (about 1-7 s at 2048 points, slower the more the
+    clouds differ), so pairs run in ``workers`` processes.
+    """
+    todo = [k for k, (pred, _t) in enumerate(clouds) if pred is not None]
+    jobs = [clouds[k] for k in todo]
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+            values = list(pool.map(_emd_job, jobs))
+    else:
+        values = [_emd_job(job) for job in jobs]
+    for k, value in zip(todo, values):
+        rows[k]["emd"] = value
+
+
+def _means(rows):
+    """Mean CD, EMD, HIS over rows (None values skipped) and the count of empty decodes."""
+
+    def mean(key):
+        values = [r[key] for r in rows if r.get(key) is not None]
+        return float(np.mean(values)) if values else None
+
+    return {"cd": mean("cd"), "emd": mean("emd"), "his": mean("his"), "count": len(rows),
+            "empty": sum(r.get("cd") is None for r in rows)}  # fmt: skip
+
+
+def split_ids(run, split="test"):
+    """The shapes a benchmark uses: a split's (``"test"``, ``"train"``, ``"val"``) or ``"all"``."""
+    if split == "all":
+        return list(run.shards.ids)
+    ids = run.shards.split(split)
+    if not ids:
+        raise InputError(run.shards.folder, f"the {split!r} split is empty (pass --split all)")
+    return ids
+
+
+#: Default limits of decoded trees: ``(max_parts, max_depth)`` of :meth:`DSGNet.decode_trees`.
+LIMITS = (64, 6)
+
+
+def _decode_in_chunks(run, z_s, z_g, limits=LIMITS, chunk=32, progress=None):
+    """Decoded :class:`~dsgnet.apps.ShapeGeometry` and trees for codes ``(n, latent)``."""
+    max_parts, max_depth = limits
+    out = []
+    for lo in range(0, len(z_s), chunk):
+        for shape in run.decode(z_s[lo : lo + chunk], z_g[lo : lo + chunk], max_parts, max_depth):
+            out.append(decoded_geometry(run, shape))
+            if progress:
+                progress()
+    return out
+
+
+def mix_pairs(run, n_pairs, seed=0, split="test"):
+    """``n_pairs`` ordered pairs ``(A, B)`` of a split with different structures and geometries (seeded).
+
+    Raises InputError when the shards are not SynChair or have no such pair.
+    """
+    ids = split_ids(run, split)
+    if run.shards.category != "SynChair":
+        raise InputError(run.shards.folder, f"synchair-mix needs SynChair shards, these are {run.shards.category}")
+    meta = {sid: run.shards.get(sid, features=False, vertices=False).meta for sid in ids}
+    candidates = [
+        (a, b)
+        for a in ids
+        for b in ids
+        if meta[a]["structure"] != meta[b]["structure"] and meta[a]["geometry"] != meta[b]["geometry"]
+    ]
+    if not candidates:
+        raise InputError(run.shards.folder, f"no {split} pair with other structures and other geometries")
+    pick = np.random.default_rng(seed).permutation(len(candidates))[:n_pairs]
+    return [candidates[k] for k in sorted(pick)]
+
+
+def check_synchair_seed(run, shape_id, synchair_seed, points=POINTS):
+    """Raise InputError unless the generator with ``synchair_seed`` rebuilds a stored shape."""
+    s, g = synchair_pair(run, shape_id, shape_id)
+    truth = shape_points(synchair_truth(run, s, g, seed=synchair_seed), points)
+    cd = metrics.chamfer(truth, stored_points(run, shape_id, points))
+    if cd > 1e-5:
+        raise InputError(
+            "--synchair-seed",
+            f"SynChair with seed {synchair_seed} does not rebuild {shape_id} "
+            f"(CD {cd * CD_SCALE:.3f} x1e-3); pass the seed the set was made with",
+        )
+
+
+def evaluate_mix(run, pairs=100, points=POINTS, seed=0, synchair_seed=0, with_emd=True, limits=LIMITS, split="test",
+                 workers=2, progress=None):  # fmt: skip
+    """synchair-mix: decode ``(S_A, G_B)`` against the generator's ``(structure A, geometry B)``."""
+    t0 = time.perf_counter()
+    chosen = mix_pairs(run, pairs, seed, split)
+    check_synchair_seed(run, chosen[0][0], synchair_seed, points)
+    ids = sorted({sid for pair in chosen for sid in pair})
+    z_s, z_g = run.encode(ids)
+    row = {sid: k for k, sid in enumerate(ids)}
+    za = z_s[[row[a] for a, _b in chosen]]
+    zb = z_g[[row[b] for _a, b in chosen]]
+    geoms = _decode_in_chunks(run, za, zb, limits)
+    shapes, clouds = [], []
+    for k, ((a, b), geom) in enumerate(zip(chosen, geoms)):
+        s, g = synchair_pair(run, a, b)
+        truth = shape_points(synchair_truth(run, s, g, seed=synchair_seed), points, seed=k)
+        tree = run.shards.get(a, features=False, vertices=False).tree
+        pred = shape_points(geom, points, seed=k)
+        shapes.append({"structure_of": a, "geometry_of": b, "truth": [s, g], "parts": geom.n_parts,
+                       **compare(pred, truth, geom.tree, tree)})  # fmt: skip
+        clouds.append((pred, truth))
+        if progress:
+            progress()
+    if with_emd:
+        add_emd(shapes, clouds, workers)
+    return _result(run, {**_means(shapes), "pairs": len(shapes)}, shapes, t0)
+
+
+def evaluate_reconstruction(run, n=None, points=POINTS, with_emd=True, limits=LIMITS, split="test", workers=2,
+                            progress=None):  # fmt: skip
+    """reconstruction: each test shape decoded from its own codes, against its registered parts."""
+    t0 = time.perf_counter()
+    ids = split_ids(run, split)[:n] if n else split_ids(run, split)
+    z_s, z_g = run.encode(ids)
+    geoms = _decode_in_chunks(run, z_s, z_g, limits)
+    shapes, clouds = [], []
+    for k, (sid, geom) in enumerate(zip(ids, geoms)):
+        tree = run.shards.get(sid, features=False, vertices=False).tree
+        pred, truth = shape_points(geom, points, seed=k), stored_points(run, sid, points, seed=k)
+        shapes.append({"shape_id": sid, "parts": geom.n_parts, **compare(pred, truth, geom.tree, tree)})
+        clouds.append((pred, truth))
+        if progress:
+            progress()
+    if with_emd:
+        add_emd(shapes, clouds, workers)
+    return _result(run, _means(shapes), shapes, t0)
+
+
+def tree_coverage_quality(generated, references):
+    """Coverage and quality under HIS: ``D[i, j] = tree_score(reference i, generated j)``.
+
+    Returns
+    -------
+    coverage : float   mean over references of the best generated score
+    quality : float    mean over generated shapes of the best reference score
+    """
+    D = np.array([[tree_score(r, g) for g in generated] for r in references])
+    return float(D.min(axis=1).mean()), float(D.min(axis=0).mean())
+
+
+def evaluate_generation(run, n=1000, points=POINTS, seed=0, limits=LIMITS, workers=2, split="test", progress=None):
+    """generation: ``n`` prior samples against the test shapes, coverage / quality under CD and HIS."""
+    t0 = time.perf_counter()
+    z = seeded_normal(2 * n, run.model.config.latent, seed)
+    geoms = _decode_in_chunks(run, z[:n], z[n:], limits, progress=progress)
+    t_decode = time.perf_counter() - t0
+    refs = split_ids(run, split)
+    ref_points = [stored_points(run, sid, points, seed=k) for k, sid in enumerate(refs)]
+    ref_trees = [run.shards.get(sid, features=False, vertices=False).tree for sid in refs]
+    gen_points = [shape_points(g, points, seed=k) for k, g in enumerate(geoms)]
+    keep = [k for k, p in enumerate(gen_points) if p is not None]
+    if not keep:
+        raise InputError(run.path, f"all {n} generated shapes are empty")
+    t1 = time.perf_counter()
+    cq = metrics.coverage_quality([gen_points[k] for k in keep], ref_points, workers=workers)
+    t_cd = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    his_cov, his_qual = tree_coverage_quality([geoms[k].tree for k in keep], ref_trees)
+    figures = {"coverage_cd": cq.coverage, "quality_cd": cq.quality, "coverage_fraction": cq.coverage_fraction,
+               "coverage_his": his_cov, "quality_his": his_qual, "generated": n, "references": len(refs),
+               "empty": n - len(keep), "seconds_decode": t_decode, "seconds_cd": t_cd,
+               "seconds_his": time.perf_counter() - t2}  # fmt: skip
+    shapes = [{"sample": k, "parts": g.n_parts} for k, g in enumerate(geoms)]
+    return _result(run, figures, shapes, t0)
+
+
+def _result(run, figures, shapes, t0):
+    return Result(run.name, run.path, run.switches, run.step, figures, shapes, time.perf_counter() - t0)
+
+
+def table_rows(benchmark, results):
+    """Header and rows of the printed table (CD x1e3, EMD x1e2)."""
+
+    def fmt(value, scale=1.0, digits=3):
+        return "-" if value is None else f"{value * scale:.{digits}f}"
+
+    if benchmark == "generation":
+        header = ["run", "model", "n", "cov CD x1e-3", "qual CD x1e-3", "cov frac", "cov HIS", "qual HIS", "empty",
+                  "s"]  # fmt: skip
+        rows = [[r.run, r.switches, str(r.figures["generated"]), fmt(r.figures["coverage_cd"], CD_SCALE),
+                 fmt(r.figures["quality_cd"], CD_SCALE), fmt(r.figures["coverage_fraction"]),
+                 fmt(r.figures["coverage_his"]), fmt(r.figures["quality_his"]), str(r.figures["empty"]),
+                 f"{r.seconds:.0f}"] for r in results]  # fmt: skip
+    else:
+        header = ["run", "model", "step", "shapes", "CD x1e-3", "EMD x1e-2", "HIS", "empty", "s"]
+        rows = [[r.run, r.switches, str(r.step), str(r.figures["count"]), fmt(r.figures["cd"], CD_SCALE),
+                 fmt(r.figures["emd"], EMD_SCALE), fmt(r.figures["his"]), str(r.figures["empty"]),
+                 f"{r.seconds:.0f}"] for r in results]  # fmt: skip
+    return header, rows
+
+
+def format_table(header, rows):
+    """Fixed-width text: the first two columns left-aligned, the others right-aligned."""
+    widths = [max(len(x) for x in col) for col in zip(header, *rows)]
+
+    def line(cells):
+        return "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+def report(benchmark, results, points, settings):
+    """The JSON document of a benchmark: conventions, settings, one row per run."""
+    return {"benchmark": benchmark, "points": points, "cd": "squared distances, mean of both directions",
+            "cd_printed_scale": CD_SCALE, "emd": "exact matching, mean Euclidean distance",
+            "emd_printed_scale": EMD_SCALE, "his": "tree_distance(gt, decoded) / size(gt)", "settings": settings,
+            "rows": [r.to_json() for r in results]}  # fmt: skip
