@@ -184,6 +184,3 @@ def demo(out_dir, steps, workers, quiet):
 
 
 import dsgnet.cli_apps  # noqa: E402, F401  (registers reconstruct, generate, ..., evaluate)
-
-if __name__ == "__main__":  # torchrun --nproc-per-node N -m dsgnet.cli train ...
-    main()
