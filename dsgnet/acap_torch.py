@@ -45,6 +45,22 @@ class _SparseApply(torch.autograd.Function):
         return ctx.At @ grad, None, None
 
 
+def sparse_apply(x, A, At):
+    """``A @ x`` for a fixed sparse ``A`` (CSR) whose transpose ``At`` is given: the
+    backward pass is ``At @ grad``, with no sparse transpose per call."""
+    return _SparseApply.apply(x, A, At)
+
+
+def csr_pair(matrix, device, dtype):
+    """A scipy sparse matrix as torch CSR tensors ``(A, A^T)`` on ``device``."""
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": matmul is all we use
+        warnings.simplefilter("ignore", UserWarning)
+        return tuple(
+            torch.sparse_csr_tensor(m.indptr, m.indices, m.data, m.shape, dtype=dtype, device=device)
+            for m in (matrix.tocsr(), matrix.T.tocsr())
+        )
+
+
 class ACAPDecoder(torch.nn.Module):
     """Decode batches of ACAP features into vertex positions, differentiably.
 
@@ -85,7 +101,7 @@ class ACAPDecoder(torch.nn.Module):
             raise ValueError(f"features must be (B, {self.n_vertices}, 9), got {tuple(features.shape)}")
         B, n = features.shape[:2]
         T = deformation_from_features(features)  # (B, n, 3, 3)
-        b = _SparseApply.apply(T.reshape(B, 9 * n).T, *self._rhs_operator(T.device, T.dtype))  # (3n, B)
+        b = sparse_apply(T.reshape(B, 9 * n).T, *self._rhs_operator(T.device, T.dtype))  # (3n, B)
         b = b.reshape(n, 3, B).permute(0, 2, 1).reshape(n, 3 * B)
         x = _PinnedSolve.apply(b[1:], self)
         p = torch.cat([torch.zeros_like(b[:1]), x], dim=0)
@@ -96,13 +112,7 @@ class ACAPDecoder(torch.nn.Module):
     def _rhs_operator(self, device, dtype):
         key = (str(device), dtype)
         if key not in self._rhs:
-            op = self.reference.rhs_operator.tocsr()
-            with warnings.catch_warnings():  # "sparse CSR support is in beta": matmul is all we use
-                warnings.simplefilter("ignore", UserWarning)
-                self._rhs[key] = tuple(
-                    torch.sparse_csr_tensor(m.indptr, m.indices, m.data, m.shape, dtype=dtype, device=device)
-                    for m in (op, op.T.tocsr())
-                )
+            self._rhs[key] = csr_pair(self.reference.rhs_operator, device, dtype)
         return self._rhs[key]
 
     def _use_dense(self, device):

@@ -70,7 +70,7 @@ class Config:
     hidden: int = 128
     latent: int = 128
     part_hidden: int = 256
-    part_channels: tuple = (16, 8)
+    part_channels: tuple = (8, 8)  # mesh convolution widths: on the template, on the half-size cube
     max_children: int = 10
     iterations: int = 2
     edges: bool = True  # False: the paper's "without edges" ablation (no relations anywhere)
@@ -487,5 +487,6 @@ def _level_losses(model, batch, sd, gd, pts, gt_points, child, cpos, crank, slot
         out["geometry"] = (err + (c - batch.centers[parts]).pow(2).sum(-1), shapes_c[leaves])
         vm = batch.vertex_mask[parts]
         if batch.vertices is not None and vm.any():  # decoded once per batch, in decode()
-            out["vertex_inputs"] = (X[vm], c[vm], parts[vm], shapes_c[leaves][vm])
+            sel = torch.nonzero(vm)[:, 0]  # index_select: its backward is a plain index_add
+            out["vertex_inputs"] = (X.index_select(0, sel), c.index_select(0, sel), parts[sel], shapes_c[leaves][sel])
     return out

@@ -8,10 +8,12 @@ across a batch (the fast path).
 
 import numpy as np
 import torch
+from scipy import sparse
 from torch import nn
 from torch.nn import functional as F
 
 from acapkit.template import SEGMENTS, box_mesh, get_template
+from dsgnet.acap_torch import csr_pair, sparse_apply
 
 #: LeakyReLU slope (StructureNet's MLPs use LeakyReLU; the paper: no batch norm).
 SLOPE = 0.1
@@ -22,16 +24,12 @@ def act(x):
 
 
 def mesh_mean_operator(vertices, faces):
-    """``(V, V)`` sparse float64: row ``i`` averages the one-ring neighbours of vertex ``i``."""
+    """``(V, V)`` scipy CSR: row ``i`` averages the one-ring neighbours of vertex ``i``."""
     from acapkit.template import Template
 
-    nb = Template(vertices, faces).neighbors.tocoo()
-    degree = np.bincount(nb.row, minlength=len(vertices))
-    return _sparse(nb.row, nb.col, 1.0 / degree[nb.row], nb.shape)
-
-
-def _sparse(rows, cols, values, shape):
-    return torch.sparse_coo_tensor(np.stack([rows, cols]), values, shape, check_invariants=True).coalesce()
+    nb = Template(vertices, faces).neighbors.tocsr().astype(np.float64)
+    degree = np.asarray(nb.sum(axis=1)).ravel()
+    return (sparse.diags(1.0 / degree) @ nb).tocsr()
 
 
 def grid_pooling(coarse_segments=SEGMENTS // 2):
@@ -44,8 +42,8 @@ def grid_pooling(coarse_segments=SEGMENTS // 2):
 
     Returns
     -------
-    down : (Vc, V) sparse float64, rows sum to 1
-    up : (V, Vc) sparse float64, rows sum to 1
+    down : (Vc, V) scipy CSR, rows sum to 1
+    up : (V, Vc) scipy CSR, rows sum to 1
     """
     fine = get_template().vertices
     coarse, _ = box_mesh(coarse_segments)
@@ -63,40 +61,49 @@ def grid_pooling(coarse_segments=SEGMENTS // 2):
                     rows.append(v)
                     cols.append(lookup[(i, j, k)])
                     vals.append(wi * wj * wk)
-    rows, cols, vals = np.array(rows), np.array(cols), np.array(vals)
-    up = _sparse(rows, cols, vals, (len(fine), len(coarse)))
-    weight = np.bincount(cols, vals, minlength=len(coarse))
-    down = _sparse(cols, rows, vals / weight[cols], (len(coarse), len(fine)))
-    return down, up
+    up = sparse.csr_matrix((vals, (rows, cols)), shape=(len(fine), len(coarse)))
+    down = sparse.csr_matrix(up.T)
+    down = sparse.diags(1.0 / np.asarray(down.sum(axis=1)).ravel()) @ down
+    return down.tocsr(), up
 
 
-def apply_vertex_operator(op, x):
-    """``(Vo, Vi) sparse, (P, Vi, C) -> (P, Vo, C)``: a linear map over the vertices of every part."""
-    P, V, C = x.shape
-    op = op.to(device=x.device, dtype=x.dtype)
-    return torch.sparse.mm(op, x.transpose(0, 1).reshape(V, P * C)).reshape(-1, P, C).transpose(0, 1)
+class VertexOperator:
+    """A fixed sparse ``(Vo, Vi)`` map over the vertices of every part.
+
+    Applied to *vertex-major* features, ``(Vi, P, C) -> (Vo, P, C)``: that layout is one
+    contiguous ``(Vi, P * C)`` matrix, so no transpose is copied around the product, and
+    the backward pass uses a cached transpose (CSR, per device and dtype).
+    """
+
+    def __init__(self, matrix):
+        self.matrix = matrix.tocsr()
+        self._torch = {}
+
+    def __call__(self, x):
+        key = (str(x.device), x.dtype)
+        if key not in self._torch:
+            self._torch[key] = csr_pair(self.matrix, x.device, x.dtype)
+        V, P, C = x.shape
+        return sparse_apply(x.reshape(V, P * C), *self._torch[key]).reshape(-1, P, C)
 
 
 class MeshConv(nn.Module):
     """Mesh graph convolution on the template: ``y_i = W_s x_i + W_n mean_{j ~ i} x_j + b``.
 
-    Shapes: ``(P, V, c_in) -> (P, V, c_out)``. The neighbour mean is taken on whichever
-    of ``x`` and ``W_n x`` has fewer channels (they commute).
+    Shapes: vertex-major ``(V, P, c_in) -> (V, P, c_out)``. The neighbour mean is taken
+    on whichever of ``x`` and ``W_n x`` has fewer channels (they commute).
     """
 
     def __init__(self, c_in, c_out, operator):
         super().__init__()
         self.own = nn.Linear(c_in, c_out)
         self.neighbors = nn.Linear(c_in, c_out, bias=False)
-        self.operator = operator  # shared (V, V) sparse mean operator, not a parameter
+        self.mean = operator  # the shared VertexOperator of neighbour means, not a parameter
 
     def forward(self, x):
         if self.neighbors.out_features < x.shape[-1]:
             return self.own(x) + self.mean(self.neighbors(x))
         return self.own(x) + self.neighbors(self.mean(x))
-
-    def mean(self, x):
-        return apply_vertex_operator(self.operator, x)
 
 
 class PartEncoder(nn.Module):
@@ -110,7 +117,7 @@ class PartEncoder(nn.Module):
     ``(P, cond)`` -> ``(P, feat)``.
     """
 
-    def __init__(self, pyramid, cond, feat, channels=(16, 8), hidden=256):
+    def __init__(self, pyramid, cond, feat, channels=(8, 8), hidden=256):
         super().__init__()
         c1, c2 = channels
         self.pyramid = pyramid
@@ -120,9 +127,9 @@ class PartEncoder(nn.Module):
         self.out = nn.Linear(hidden + 3 + cond, feat)
 
     def forward(self, features, centers, cond):
-        h = apply_vertex_operator(self.pyramid.down, act(self.conv1(features)))
-        h = act(self.conv2(h))
-        h = act(self.flat(h.reshape(len(h), -1)))
+        x = features.transpose(0, 1).contiguous()  # vertex-major (V, P, 9)
+        h = act(self.conv2(self.pyramid.down(act(self.conv1(x)))))
+        h = act(self.flat(h.transpose(0, 1).reshape(len(features), -1)))
         return act(self.out(torch.cat([h, centers, cond], dim=-1)))
 
 
@@ -133,7 +140,7 @@ class PartDecoder(nn.Module):
     Shapes: ``(P, feat), (P, cond) -> (P, V, 9)`` normalised features, ``(P, 3)`` centres.
     """
 
-    def __init__(self, pyramid, cond, feat, channels=(16, 8), hidden=256):
+    def __init__(self, pyramid, cond, feat, channels=(8, 8), hidden=256):
         super().__init__()
         c1, c2 = channels
         self.pyramid, self.c2 = pyramid, c2
@@ -146,21 +153,20 @@ class PartDecoder(nn.Module):
     def forward(self, feat, cond):
         x = torch.cat([feat, cond], dim=-1)
         h = act(self.flat(act(self.inp(x)))).reshape(len(x), self.pyramid.n_coarse, self.c2)
-        h = apply_vertex_operator(self.pyramid.up, act(self.conv1(h)))
-        return self.conv2(h), self.center(x)
+        h = self.pyramid.up(act(self.conv1(h.transpose(0, 1).contiguous())))  # vertex-major
+        return self.conv2(h).transpose(0, 1), self.center(x)
 
 
 class MeshPyramid:
     """The operators the part VAE shares: neighbour means on the template and on the
-    half-resolution cube, and pooling between them (float32, not parameters)."""
+    half-resolution cube, and pooling between them (:class:`VertexOperator`, not parameters)."""
 
     def __init__(self):
         t = get_template()
         cv, cf = box_mesh(SEGMENTS // 2)
-        self.fine = mesh_mean_operator(t.vertices, t.faces).float()
-        self.coarse = mesh_mean_operator(cv, cf).float()
-        down, up = grid_pooling()
-        self.down, self.up = down.float(), up.float()
+        self.fine = VertexOperator(mesh_mean_operator(t.vertices, t.faces))
+        self.coarse = VertexOperator(mesh_mean_operator(cv, cf))
+        self.down, self.up = (VertexOperator(m) for m in grid_pooling())
         self.n_coarse = len(cv)
 
 

@@ -11,7 +11,7 @@ from acapkit.shards import open_shards
 from dsgnet import reference
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
-from dsgnet.modules import grid_pooling
+from dsgnet.modules import VertexOperator, grid_pooling
 from dsgnet.train import pair_items
 
 
@@ -50,10 +50,14 @@ def test_collate_sorts_nodes_by_depth_and_keeps_each_tree(data):
 
 @pytest.mark.parametrize("edges", [True, False])
 def test_batched_path_matches_the_per_shape_reference(data, edges):
-    """Losses and gradients of the level-by-level batch equal the node-by-node recursion."""
-    model = make_model(data, edges=edges)
+    """Losses and gradients of the level-by-level batch equal the node-by-node recursion.
+
+    In float64, so that what is compared is the bookkeeping, not the order of float32 sums
+    over a million vertex rows.
+    """
+    model = make_model(data, edges=edges).double()
     items = [data[i] for i in range(len(data))]
-    out = model(collate(items))
+    out = model(collate(items, dtype=torch.float64))
     out["loss"].backward()
     batched = gradients(model)
     model.zero_grad()
@@ -96,11 +100,16 @@ def test_pooling_interpolates_linear_fields_exactly():
     from acapkit.template import box_mesh, get_template
 
     down, up = grid_pooling()
-    fine = torch.as_tensor(get_template().vertices)
-    coarse = torch.as_tensor(box_mesh(15)[0])
-    assert torch.allclose(torch.sparse.mm(up, coarse), fine, atol=1e-12)
-    ones = torch.ones(fine.shape[0], 1, dtype=torch.float64)
-    assert torch.allclose(torch.sparse.mm(down, ones), torch.ones(coarse.shape[0], 1, dtype=torch.float64))
+    fine, coarse = get_template().vertices, box_mesh(15)[0]
+    np.testing.assert_allclose(up @ coarse, fine, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(down.sum(axis=1)).ravel(), 1.0)
+    # the torch operator on vertex-major features, with its gradient
+    op = VertexOperator(up)
+    x = torch.tensor(np.stack([coarse, 2 * coarse], axis=1), requires_grad=True)  # (Vc, 2, 3)
+    y = op(x)
+    np.testing.assert_allclose(y.detach().numpy()[:, 1], 2 * fine, atol=1e-12)
+    y.sum().backward()
+    np.testing.assert_allclose(x.grad.numpy()[:, 0, 0], np.asarray(up.sum(axis=0)).ravel(), atol=1e-12)
 
 
 # -- bad input, caught before training ----------------------------------------------------
