@@ -12,6 +12,7 @@ from scipy import sparse
 from torch import nn
 from torch.nn import functional as F
 
+from acapkit import topology
 from acapkit.template import SEGMENTS, box_mesh, get_template
 from dsgnet.acap_torch import csr_pair, sparse_apply
 
@@ -25,9 +26,7 @@ def act(x):
 
 def mesh_mean_operator(vertices, faces):
     """``(V, V)`` scipy CSR: row ``i`` averages the one-ring neighbours of vertex ``i``."""
-    from acapkit.template import Template
-
-    nb = Template(vertices, faces).neighbors.tocsr().astype(np.float64)
+    nb = topology.adjacency(topology.unique_edges(faces), len(vertices))
     degree = np.asarray(nb.sum(axis=1)).ravel()
     return (sparse.diags(1.0 / degree) @ nb).tocsr()
 

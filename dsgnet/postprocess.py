@@ -38,7 +38,7 @@ from scipy.spatial import cKDTree
 
 from acapkit.sample import sample_surface
 from acapkit.template import box_mesh, get_template
-from acapkit.topology import face_areas
+from acapkit.topology import face_areas, vertex_normals
 from dsgnet.data import EDGE_TYPES
 
 STRUCTURE_WEIGHT = 1.0
@@ -272,16 +272,6 @@ def _coarse_vertex_ids(segments=6):
     return ids[d < 1e-9]
 
 
-def _vertex_normals(vertices, faces):
-    """Area-weighted unit vertex normals ``(V, 3)``."""
-    tri = vertices[faces]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    out = np.zeros_like(vertices)
-    for c in range(3):
-        np.add.at(out, faces[:, c], n)
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
-
-
 @dataclass
 class _State:
     """The loss at some offsets and the closest points that define it."""
@@ -310,7 +300,7 @@ class _Problem:
         parts = _surface_samples(vertices, faces, np.maximum(counts, dense), seed)
         corners = _coarse_vertex_ids()
         self.dense = [np.concatenate([p, v[corners]]) for (p, _n), v in zip(parts, vertices)]
-        self.dense_normals = [np.concatenate([n, _vertex_normals(v, faces)[corners]]) for (_p, n), v in
+        self.dense_normals = [np.concatenate([n, vertex_normals(v, faces)[corners]]) for (_p, n), v in
                               zip(parts, vertices)]  # fmt: skip
         self.trees = [cKDTree(p) for p in self.dense]
         self.owner = np.repeat(np.arange(P), counts)

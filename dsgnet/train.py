@@ -30,7 +30,7 @@ import torch
 
 from acapkit.errors import InputError
 from acapkit.fileio import write_atomic
-from dsgnet.data import TreeDataset, collate
+from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
 
 CHECKPOINT = "checkpoint.pt"
@@ -109,8 +109,7 @@ class Run:
             mean, std = self.data.feature_stats(seed=options.seed)
             self.config = config or Config()
             self.model = DSGNet(len(self.data.vocab), self.data.vocab.allowed, self.config, mean, std).to(self.device)
-            self.optimizer = torch.optim.Adam(self.model.parameters(), lr=options.lr)
-            self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, options.lr_decay_every, options.lr_decay)
+            self._make_optimizer()
             self.step = 0
             if self.rank == 0:
                 open(os.path.join(self.out, METRICS), "w").close()
@@ -136,15 +135,19 @@ class Run:
         self.config = Config.from_json(state["config"])
         self.model = DSGNet(len(self.data.vocab), self.data.vocab.allowed, self.config).to(self.device)
         self.model.load_state_dict(state["model"])
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.options.lr)
+        self._make_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, self.options.lr_decay_every,
-                                                         self.options.lr_decay)  # fmt: skip
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = state["step"]
         if self.rank == 0:
             _truncate_metrics(os.path.join(self.out, METRICS), self.step)
         self.log(f"resumed {self.out} at step {self.step}")
+
+    def _make_optimizer(self):
+        """Adam and the paper's step decay (x lr_decay every lr_decay_every steps)."""
+        o = self.options
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=o.lr)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, o.lr_decay_every, o.lr_decay)
 
     def save(self):
         if self.rank != 0:
@@ -203,10 +206,7 @@ class Run:
     def evaluate(self):
         """Held-out reconstruction (teacher-forced, codes = means): geometry and vertex error."""
         self.model.eval()
-        items = [self.data.shards.get(i) for i in self.eval_ids]
-        from dsgnet.data import shape_item
-
-        items = [shape_item(r, self.data.vocab) for r in items]
+        items = [shape_item(self.data.shards.get(i), self.data.vocab) for i in self.eval_ids]
         batch = collate(items, None, device=self.device)
         out = self.model(batch)
         v = out["shape_terms"]["vertex"].sum() / max(1, len(batch.centers))
