@@ -1,7 +1,9 @@
 """Non-rigid registration of the template box onto part meshes.
 
-The template is placed into the part's oriented box and deformed onto the part's
-surface by a Gauss-Newton non-rigid ICP (in the spirit of Zollhofer et al.):
+The template is placed into the part's oriented box, or, where the part is bent (a
+curved slat, a torus segment, an L), into that box bent along the part's centre curve,
+and deformed onto the part's surface by a Gauss-Newton non-rigid ICP (in the spirit of
+Zollhofer et al.):
 
 - data terms: every template vertex is pulled to the tangent plane of its nearest target
   sample (point-to-plane), and a subset of target samples pulls its nearest template
@@ -21,10 +23,12 @@ and faces: its ACAP features relative to the undeformed template describe the pa
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from acapkit import acap, obb, topology
@@ -51,6 +55,10 @@ class Options:
     min_facing : float         cosine below which a vertex ignores a sample facing away
     local_model : str          "affine" (the one-ring's deformation gradient) or "rigid"
                                (its rotation, ARAP): what the regulariser keeps
+    bent_start : float         start from the box bent along the part's centre curve when
+                               that start's distance to the part is below this fraction of
+                               the straight box's (0: always the straight box); the bent start
+                               already covers the part, so the reverse term is off from it
     seed : int                 sampling seed (results are deterministic)
     report_samples : int       surface samples per side for the quality report
     """
@@ -61,6 +69,7 @@ class Options:
     reverse_weight: float = 1.0
     min_facing: float = 0.3
     local_model: str = "affine"
+    bent_start: float = 0.7
     seed: int = 0
     report_samples: int = 10000
 
@@ -239,10 +248,13 @@ def register(vertices, faces, options=Options(), source="part"):
     B = box.rotation * (box.size * 2.0) / scale
     spacing = np.sqrt(topology.face_areas(target_v, f).sum() / len(samples))  # between samples
     target = _Target(samples, normals, spacing)
+    place, start_name = _start(samples, box.rotation, box.size / scale, B, options.bent_start)
+    if start_name == "bent":
+        options = replace(options, reverse_weight=0.0)
     x, previous = None, None
     for segments, iterations, rigid0, rigid1 in options.levels:
         level = _level(segments)
-        x = level.vertices @ B.T if x is None else _upsampling(segments, previous) @ x
+        x = place(level.vertices) if x is None else _upsampling(segments, previous) @ x
         x = _fit_level(level, x, B, target, reverse, iterations, (rigid0, rigid1), options)
         previous = segments
     x, untangle_steps = _untangle(x, level, target.project)
@@ -251,6 +263,7 @@ def register(vertices, faces, options=Options(), source="part"):
     report = quality_report(registered, v, f, options.report_samples, options.seed, box=box)
     report.update(
         cleaning=notes,
+        start=start_name,
         untangle_steps=untangle_steps,
         seconds=round(seconds, 4),
         report_seconds=round(time.perf_counter() - start - seconds, 4),
@@ -339,12 +352,14 @@ def _rest_moment_inverse(level, B, normal_pairs):
     return np.linalg.inv(B @ edge_moment @ B.T + normal_pairs)
 
 
-def _block_cg(A, B, X, tol=1e-8, max_iter=200):
+def _block_cg(A, B, X, tol=1e-6, max_iter=200):
     """Jacobi-preconditioned conjugate gradients on the columns of ``B`` at once.
 
     ``A`` is symmetric positive definite (a Laplacian plus a positive diagonal) and
     ``X`` the previous iterate, so a few dozen products suffice: far cheaper than a
-    new factorisation each iteration.
+    new factorisation each iteration. A relative residual of 1e-6 is ample for a
+    Gauss-Newton step (1e-8 took ~10% longer for the same Chamfer to 3 digits; 1e-5 left
+    a vertex of the bevelled bar with a zero gradient determinant).
     """
     inv_diag = 1.0 / A.diagonal()
     R = B - A @ X
@@ -507,16 +522,16 @@ def _closest_on_template(level, x, points, min_gap):
     if len(far) == 0:
         return None, far
     cand = level.vertex_faces[vertex[far]]  # (k, w), -1 padded
-    p = points[far]
-    best, best_d = np.zeros(len(far), dtype=np.int64), np.full(len(far), np.inf)
-    best_c = np.zeros((len(far), 3))
-    for k in range(cand.shape[1]):
-        ok = cand[:, k] >= 0
-        c = closest_points_on_triangles(p[ok], x[level.faces[cand[ok, k]]])
-        d = np.linalg.norm(c - p[ok], axis=1)
-        idx = np.flatnonzero(ok)
-        better = d < best_d[idx]
-        best[idx[better]], best_d[idx[better]], best_c[idx[better]] = cand[idx[better], k], d[better], c[better]
+    rows, cols = np.nonzero(cand >= 0)  # every (point, candidate face) pair, in one call
+    faces = cand[rows, cols]
+    c = closest_points_on_triangles(points[far][rows], x[level.faces[faces]])
+    d = np.full(cand.shape, np.inf)
+    d[rows, cols] = np.einsum("ij,ij->i", c - points[far][rows], c - points[far][rows])
+    pick = np.argmin(d, axis=1)  # the first of equals, as a sequential scan
+    best = cand[np.arange(len(far)), pick]
+    at = np.full(cand.shape, -1, dtype=np.int64)
+    at[rows, cols] = np.arange(len(rows))
+    best_c = c[at[np.arange(len(far)), pick]]
     bary = _barycentric(best_c, x[level.faces[best]])
     rows = np.repeat(np.arange(len(far)), 3)
     W = sp.csr_matrix((bary.ravel(), (rows, level.faces[best].ravel())), shape=(len(far), len(x)))
@@ -539,3 +554,142 @@ def _face_normals(vertices, faces):
     tri = vertices[faces]
     n = topology.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+
+def _start(samples, rotation, size, B, ratio, probes=3000):
+    """The first level's placement: the template in the box, or bent along the part.
+
+    The bent placement (:func:`_bent_placement`) is taken when its symmetric mean
+    distance to the part (template vertices to samples and back, nearest neighbours) is
+    below ``ratio`` times the straight box's, so straight parts keep the box start.
+
+    Returns
+    -------
+    place : callable   template-level vertices ``(n, 3)`` -> placed ``(n, 3)``
+    name : str         "box" or "bent"
+    """
+
+    def placed(p):
+        return p @ B.T
+
+    if not ratio > 0:
+        return placed, "box"
+    bent = _bent_placement(samples, rotation, size)
+    if bent is None:
+        return placed, "box"
+    probe = samples[:: max(1, len(samples) // probes)]
+    tree = cKDTree(probe)
+    t = get_template().vertices
+
+    def distance(x):
+        return 0.5 * (tree.query(x)[0].mean() + cKDTree(x).query(probe)[0].mean())
+
+    if distance(bent(t)) < ratio * distance(placed(t)):
+        return bent, "bent"
+    return placed, "box"
+
+
+def _bent_placement(samples, rotation, size, points=1500, sections=16, k=8):
+    """The box bent along the part's centre curve, as a placement function, or None.
+
+    The centre curve is found spectrally: the Fiedler vector of a k-nearest-neighbour
+    graph over ``points`` samples orders an elongated part from one end to the other
+    (its level sets are cross-sections, even round a bend or an L's corner), and the
+    centroids of ``sections`` equal-count slices of that order, lightly smoothed and
+    extended to the extreme samples at both ends, give a polyline. The box's longest
+    axis is mapped along it by arc length, its other two axes along a frame
+    parallel-transported from the box's (so a straight part gets its box back, and a
+    planar bend keeps the axis normal to its plane), scaled to the median cross-section
+    half extents. Positions and frames are interpolated linearly between polyline
+    vertices, so the placement is continuous and, where the curve bends less than the
+    cross-section is wide, free of fold-overs.
+
+    Parameters
+    ----------
+    samples : (s, 3) float       the part's surface samples (normalised frame)
+    rotation : (3, 3) float      the box's axes (columns)
+    size : (3,) float            its edge lengths in the same units
+
+    Returns
+    -------
+    callable or None
+      template-level vertices (a cube ``[-0.25, 0.25]^3``) ``(n, 3)`` -> ``(n, 3)``; None
+      where the samples' graph is disconnected or the spectral order is not usable.
+    """
+    P = samples[:: max(1, len(samples) // points)]
+    m = len(P)
+    if m < 4 * sections or m <= k:
+        return None
+    _, nearest = cKDTree(P).query(P, k=k + 1)
+    W = sp.csr_matrix((np.ones(m * k), (np.repeat(np.arange(m), k), nearest[:, 1:].ravel())), shape=(m, m))
+    W = W.maximum(W.T)
+    if connected_components(W, directed=False)[0] != 1:
+        return None
+    degree = sp.diags(np.asarray(W.sum(axis=1)).ravel()).tocsc()
+    try:  # generalised Fiedler vector: L f = lambda D f, second smallest
+        values, vectors = spla.eigsh((degree - W).tocsc(), k=2, M=degree, sigma=-1e-6, which="LM")
+    except (spla.ArpackError, RuntimeError):
+        return None
+    fiedler = vectors[:, np.argsort(values)[1]]
+    a = int(np.argmax(size))
+    axis = rotation[:, a]
+    if (P @ axis) @ (fiedler - fiedler.mean()) < 0:
+        fiedler = -fiedler  # the curve runs from the box's -axis end to its +axis end
+    section = np.empty(m, dtype=np.int64)
+    section[np.argsort(fiedler, kind="stable")] = np.arange(m) * sections // m
+    count = np.bincount(section, minlength=sections)
+    c = np.stack([np.bincount(section, P[:, i], sections) for i in range(3)], axis=1) / count[:, None]
+    for _ in range(2):
+        c[1:-1] = 0.25 * c[:-2] + 0.5 * c[1:-1] + 0.25 * c[2:]
+    t0, t1 = _unit(c[1] - c[0]), _unit(c[-1] - c[-2])
+    e0 = max(0.0, -float(((P[section == 0] - c[0]) @ t0).min()))
+    e1 = max(0.0, float(((P[section == sections - 1] - c[-1]) @ t1).max()))
+    c = np.vstack([c[0] - e0 * t0, c, c[-1] + e1 * t1])
+    seg = np.diff(c, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    if not (seg_len > 0).all():
+        return None
+    arclen = np.concatenate([[0.0], np.cumsum(seg_len)])
+    tangent = seg / seg_len[:, None]
+    vertex_tangent = np.vstack([tangent[:1], [_unit(t) for t in tangent[:-1] + tangent[1:]], tangent[-1:]])
+    frames = [_min_rotation(axis, vertex_tangent[0])]
+    for i in range(1, len(vertex_tangent)):
+        frames.append(_min_rotation(vertex_tangent[i - 1], vertex_tangent[i]))
+    if any(f is None for f in frames):
+        return None  # the curve turns back on itself
+    frames = np.array(frames)
+    frames[0] = frames[0] @ rotation
+    for i in range(1, len(frames)):
+        frames[i] = frames[i] @ frames[i - 1]
+    # cross-section half extents: each curve vertex's largest sample offsets, the median
+    others = [i for i in range(3) if i != a]
+    near = cKDTree(c).query(P)[1]
+    local = np.einsum("nji,nj->ni", frames[near], P - c[near])[:, others]
+    extent = np.zeros((len(c), 2))
+    np.maximum.at(extent, near, np.abs(local))
+    half = np.median(extent[np.bincount(near, minlength=len(c)) > 0], axis=0)
+
+    def place(p):
+        s = np.clip((p[:, a] + 0.25) / 0.5, 0.0, 1.0) * arclen[-1]
+        i = np.clip(np.searchsorted(arclen, s, side="right") - 1, 0, len(seg) - 1)
+        u = ((s - arclen[i]) / seg_len[i])[:, None]
+        frame = (1.0 - u)[:, :, None] * frames[i] + u[:, :, None] * frames[i + 1]
+        q = np.zeros_like(p)
+        q[:, others] = p[:, others] / 0.25 * half
+        return c[i] + u * seg[i] + np.einsum("nij,nj->ni", frame, q)
+
+    return place
+
+
+def _min_rotation(a, b):
+    """The rotation ``(3, 3)`` taking unit ``a`` to unit ``b`` about ``a x b``; None if opposite."""
+    v = np.cross(a, b)
+    cos = float(a @ b)
+    if cos < -1.0 + 1e-9:
+        return None
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + K + K @ K / (1.0 + cos)
+
+
+def _unit(v):
+    return v / max(float(np.linalg.norm(v)), 1e-300)

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from acapkit import meshio, procedural, registration
+from acapkit import meshio, obb, procedural, registration
 from acapkit.cli import main
 from acapkit.errors import InputError
+from acapkit.sample import sample_surface
 from acapkit.template import get_template
 
 T = get_template()
@@ -111,10 +112,49 @@ def test_cli_register(tmp_path):
 
 @pytest.mark.parametrize("name", ["cylinder", "bevelled bar"])
 def test_smooth_parts_register_without_folds(name):
-    # capsule and thin panel: above; the bent plank and torus segment still fold
+    # capsule and thin panel: above; bent parts: below
     v, f = procedural.PARTS[name]()
     r = registration.register(v, f, FAST).report
     assert r["chamfer_mean"] < 2e-4 and r["inverted_triangles"] == 0 and r["min_det"] > 0
+    assert r["start"] == "box"  # a straight part keeps the box start
+
+
+@pytest.mark.parametrize("name", ["bent plank", "torus segment"])
+def test_bent_parts_register_without_folds_from_the_bent_start(name):
+    v, f = procedural.PARTS[name]()
+    r = registration.register(v, f, FAST).report
+    assert r["start"] == "bent"
+    assert r["chamfer_mean"] < 5e-4 and r["inverted_triangles"] == 0
+
+
+def test_bent_placement_follows_the_centre_curve():
+    v, f = procedural.torus_segment()  # major radius 0.25, tube radius 0.03, a half turn
+    box = obb.fit_obb(v)
+    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
+    samples = sample_surface((v - box.center) / scale, f, 30000, 0)
+    place = registration._bent_placement(samples, box.rotation, box.size / scale)
+    x = place(T.vertices) * scale + box.center
+    assert registration.count_inverted(x) == 0
+    # the placed box's centre line (its long-axis edge midpoints) runs round the arc
+    a = int(np.argmax(box.size))
+    others = [k for k in range(3) if k != a]
+    axis_line = np.all(np.isclose(T.vertices[:, others], 0.0), axis=1)
+    radius = np.linalg.norm(x[axis_line][:, [0, 2]], axis=1)
+    assert axis_line.sum() >= 2 and np.abs(radius - 0.25).max() < 0.02
+    # and a straight part's placement is its box
+    v, f = procedural.cylinder()
+    box = obb.fit_obb(v)
+    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
+    samples = sample_surface((v - box.center) / scale, f, 30000, 0)
+    place = registration._bent_placement(samples, box.rotation, box.size / scale)
+    boxed = box.place_template(T.vertices)
+    assert np.abs(place(T.vertices) * scale + box.center - boxed).max() < 0.05 * np.ptp(v, axis=0).max()
+
+
+def test_box_start_only_when_asked():
+    v, f = procedural.torus_segment()
+    r = registration.register(v, f, registration.Options(report_samples=2000, bent_start=0.0)).report
+    assert r["start"] == "box" and r["chamfer_mean"] < 2e-3
 
 
 def test_rigid_local_model_still_available():
