@@ -210,10 +210,65 @@ def fit_obb(points, min_relative_size=MIN_RELATIVE_SIZE, min_size=1e-9, source="
     p = p[np.isfinite(p).all(axis=1)]
     if len(p) == 0:
         raise InputError(source, "no finite points to fit a box to")
-    p = np.unique(p, axis=0)  # sorted, deduplicated: independent of input order
+    p = sorted_unique(p)  # independent of input order
     box = _tight_box(p)
     floor = max(min_size, min_relative_size * box.size.max())
     return Box(box.center, np.maximum(box.size, floor), box.rotation)
+
+
+def hull_points(points, source="points"):
+    """The points a box fit depends on: the convex hull's vertices, sorted, unique.
+
+    :func:`fit_obb` of them is :func:`fit_obb` of ``points`` (a box is bounded by the hull,
+    and its orientation is searched over the hull), and the hull of a union of sets is
+    the hull of their hulls' vertices: a parent's box can be fitted from its children's
+    hull points, a few hundred, instead of every vertex below it.
+
+    Parameters
+    ----------
+    points : (n, 3) float   non-finite rows are dropped
+
+    Returns
+    -------
+    hull : (k, 3) float
+      Lexicographically sorted; flat sets give the hull of their plane, collinear or
+      single points all unique points.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(source, f"points must be (n, 3), got {p.shape}")
+    p = sorted_unique(p[np.isfinite(p).all(axis=1)])
+    if len(p) <= 4:
+        return p
+    try:
+        return p[np.sort(ConvexHull(p).vertices)]
+    except (QhullError, ValueError):  # flat: take the hull within the plane
+        pass
+    centered = p - p.mean(axis=0)
+    _, spread, vt = np.linalg.svd(centered, full_matrices=False)
+    if spread[1] <= 1e-9 * spread[0]:
+        return p
+    try:
+        return p[np.sort(ConvexHull(centered @ vt[:2].T).vertices)]
+    except (QhullError, ValueError):
+        return p
+
+
+def sorted_unique(points):
+    """``(k, 3)``: the distinct rows of ``(n, 3)`` points in lexicographic order.
+
+    The rows of ``np.unique(points, axis=0)``, several times faster (a lexsort on three
+    float keys instead of a sort on a structured view).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) == 0:
+        return p.reshape(0, 3)
+    p = p[np.lexsort(p.T[::-1])]
+    keep = np.ones(len(p), dtype=bool)
+    keep[1:] = (p[1:] != p[:-1]).any(axis=1)
+    return p[keep]
 
 
 def pca_obb(points, source="points"):

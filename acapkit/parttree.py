@@ -23,7 +23,7 @@ import numpy as np
 
 from acapkit.errors import InputError
 from acapkit.fileio import read_json, write_atomic
-from acapkit.obb import UNIT_CORNERS, Box, fit_obb
+from acapkit.obb import UNIT_CORNERS, Box, fit_obb, hull_points
 from acapkit.semantics import Semantics, guess_category, load_semantics
 
 #: Relation types and their parameter counts (DESIGN.md): ROT_SYM pivot(3), axis(3),
@@ -359,7 +359,11 @@ def compute_boxes(tree):
 
 
 def _fit_subtree(node, source, ancestors):
-    """Fit the boxes below ``node`` and return the points of its leaves, ``(n, 3)`` or None."""
+    """Fit the boxes below ``node``; the hull points of its leaves, ``(k, 3)``, or None.
+
+    A parent's box is fitted to its children's hull points: the same box as from every
+    vertex below it (:func:`acapkit.obb.hull_points`), without the cost.
+    """
     if node.is_leaf:
         if node.mesh is not None:
             points = node.mesh[0] if len(node.mesh[1]) else None
@@ -372,9 +376,13 @@ def _fit_subtree(node, source, ancestors):
         ]
         point_sets = [p for p in point_sets if p is not None]
         points = np.concatenate(point_sets) if point_sets else None
-    if points is not None and (node.mesh is not None or not node.is_leaf):
-        node.box = fit_obb(points, source=f"{source}: {node.full_label}").to_structurenet()
-    return points
+    if points is None:
+        return None
+    where = f"{source}: {node.full_label}"
+    hull = hull_points(points, source=where)
+    if node.mesh is not None or not node.is_leaf:
+        node.box = fit_obb(hull, source=where).to_structurenet()
+    return hull
 
 
 # -- filters ------------------------------------------------------------------------------

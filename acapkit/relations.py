@@ -40,7 +40,7 @@ from scipy.spatial import cKDTree
 
 from acapkit.obb import fit_obb
 from acapkit.parttree import Edge, node_geometry, walk
-from acapkit.proximity import points_to_mesh_distance
+from acapkit.proximity import closest_points_on_triangles, points_to_mesh_distance
 from acapkit.sample import sample_surface, surface_centroid
 
 #: Adjacency: minimum surface distance / mean part radius below this.
@@ -194,13 +194,44 @@ class _Part:
         return cKDTree(self.surface_points)
 
     @functools.cached_property
+    def corner_faces(self):
+        """The faces at each vertex, CSR: ``(starts (v + 1,) int, faces (3m,) int)``."""
+        order = np.argsort(self.faces.ravel(), kind="stable")
+        counts = np.bincount(self.faces.ravel(), minlength=len(self.vertices))
+        return np.concatenate([[0], np.cumsum(counts)]), order // 3
+
+    @functools.cached_property
+    def edge_lengths(self):
+        """``(m, 3) float``: the length of each face's edges."""
+        tri = self.vertices[self.faces]
+        return np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)
+
+    @functools.cached_property
+    def corner_reach(self):
+        """``(v,) float``: the longest edge of the faces at each vertex (0 if none)."""
+        reach = np.zeros(len(self.vertices))
+        np.maximum.at(reach, self.faces.ravel(), np.repeat(self.edge_lengths.max(axis=1), 3))
+        return reach
+
+    @functools.cached_property
+    def face_spheres(self):
+        """Bounding sphere of each face: ``(centers (m, 3) float, radii (m,) float)``."""
+        tri = self.vertices[self.faces]
+        center = tri.mean(axis=1)
+        return center, np.linalg.norm(tri - center[:, None], axis=2).max(axis=1)
+
+    @functools.cached_property
+    def bounds(self):
+        """The axis-aligned box of the surface: ``(lo (3,) float, hi (3,) float)``."""
+        return self.vertices.min(axis=0), self.vertices.max(axis=0)
+
+    @functools.cached_property
     def centroid(self):
         return surface_centroid(self.vertices, self.faces)
 
     @functools.cached_property
     def longest_edge(self):
-        tri = self.vertices[self.faces]
-        return float(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max())
+        return float(self.edge_lengths.max())
 
     @functools.cached_property
     def reach(self):
@@ -226,12 +257,27 @@ def _surface_distance(a, b):
     return float(min(nearest))
 
 
-def _chamfer(a, b, kind, params):
+def _chamfer(a, b, kind, params, limit=np.inf):
+    """Symmetric Chamfer distance of ``kind(params)`` from a to b; exact below ``limit``.
+
+    At or above ``limit`` a lower bound may come back instead (enough to reject).
+    """
     # Symmetries are isometries, so b -> a distances are measured by moving b's samples
     # back with the inverse: both directions reuse the parts' cached trees.
-    forward = b.tree.query(apply_symmetry(kind, params, a.points))[0].mean()
-    backward = a.tree.query(apply_symmetry(kind, invert_symmetry(kind, params), b.points))[0].mean()
-    return 0.5 * (forward + backward)
+    moved = (apply_symmetry(kind, params, a.points), apply_symmetry(kind, invert_symmetry(kind, params), b.points))
+    trees = (b.tree, a.tree)
+    # A wrong transform leaves most samples far from the other part: a search capped at
+    # 4 x limit gives up on them early, and the capped mean bounds the true one from below.
+    cap = 4.0 * limit
+    capped = [tree.query(points, distance_upper_bound=cap)[0] for tree, points in zip(trees, moved)]
+    lower = 0.5 * sum(np.minimum(d, cap).mean() for d in capped)
+    if lower >= limit:
+        return lower
+    for d, tree, points in zip(capped, trees, moved):
+        far = np.isinf(d)
+        if far.any():
+            d[far] = tree.query(points[far])[0]
+    return 0.5 * (capped[0].mean() + capped[1].mean())
 
 
 def min_surface_distance(mesh_a, mesh_b, samples=SAMPLES, seed=SEED):
@@ -322,12 +368,73 @@ def _adjacent(a, b, limit):
     # point lies within its triangle's longest edge of a vertex. Only pairs between the
     # bounds pay for the exact refinement.
     reach = limit + a.longest_edge + b.longest_edge
-    d = b.surface_tree.query(a.surface_points, distance_upper_bound=reach)[0].min()  # inf beyond
-    if d < limit:
+    # inf beyond reach; only points within reach of b's bounding box can be nearer
+    d = np.full(len(a.surface_points), np.inf)
+    lo, hi = b.bounds
+    near = ((a.surface_points > lo - reach) & (a.surface_points < hi + reach)).all(axis=1)
+    d[near] = b.surface_tree.query(a.surface_points[near], distance_upper_bound=reach)[0]
+    if d.min() < limit:
         return True
-    if d - a.longest_edge - b.longest_edge >= limit:
+    if d.min() - a.longest_edge - b.longest_edge >= limit:
         return False
-    return _surface_distance(a, b) < limit
+    return _nearer_than(a, b, limit, d) or _nearer_than(b, a, limit)
+
+
+def _nearer_than(one, other, limit, d=None):
+    """Whether some surface point of ``one`` lies within ``limit`` of ``other``'s surface.
+
+    The same answer as comparing :func:`_surface_distance`'s refinement with ``limit``
+    (its closest surface points, measured exactly), at a fraction of the cost: exact
+    distances are taken only for the (point, triangle) pairs that bounds cannot settle.
+    A surface point within ``limit`` of a point ``p`` lies in a triangle within that
+    triangle's longest edge of each of its corners ``c``, so ``|p - c| - reach(c) <
+    limit`` (``reach``: the longest edge at the corner) and ``|p - g| - r < limit`` for
+    the triangle's bounding sphere ``(g, r)``.
+
+    Parameters
+    ----------
+    d : (n,) float, optional
+      Distances from ``one.surface_points`` to ``other.surface_points``, inf past
+      ``limit + other.longest_edge`` or more (queried when omitted).
+    """
+    reach = limit + other.longest_edge
+    if d is None:
+        d = other.surface_tree.query(one.surface_points, distance_upper_bound=reach)[0]
+    close = np.argsort(d, kind="stable")[:_REFINE]
+    points = one.surface_points[close[d[close] < reach]]
+    if len(points) == 0:
+        return False
+    pairs = cKDTree(points).sparse_distance_matrix(other.surface_tree, reach, output_type="ndarray")
+    corner = pairs["j"] - len(other.points)  # surface_points are samples, then the vertices
+    keep = corner >= 0
+    keep[keep] = pairs["v"][keep] - other.corner_reach[corner[keep]] < limit
+    point, face = _expand(pairs["i"][keep], corner[keep], *other.corner_faces)
+    center, radius = other.face_spheres
+    keep = np.linalg.norm(points[point] - center[face], axis=1) - radius[face] < limit
+    point, face = point[keep], face[keep]
+    if len(point) == 0:
+        return False
+    triangles = other.vertices[other.faces[face]]
+    gap = np.linalg.norm(points[point] - closest_points_on_triangles(points[point], triangles), axis=1)
+    return bool(gap.min() < limit)
+
+
+def _expand(rows, keys, starts, values):
+    """Pair each ``rows[i]`` with every value of ``keys[i]`` in a CSR table.
+
+    Parameters
+    ----------
+    rows, keys : (n,) int
+    starts : (k + 1,) int     values of key ``j`` are ``values[starts[j]:starts[j + 1]]``
+    values : (m,) int
+
+    Returns
+    -------
+    rows, values : (p,) int   one pair per (i, value of keys[i])
+    """
+    counts = starts[keys + 1] - starts[keys]
+    first = np.repeat(starts[keys] - np.cumsum(counts) + counts, counts)
+    return np.repeat(rows, counts), values[first + np.arange(counts.sum())]
 
 
 def _rotation_frame(centers, axes):
@@ -352,18 +459,20 @@ def _rotation_frame(centers, axes):
 
 def _best_symmetries(a, b, group_center, axes, limit):
     """``[(kind, params)]``: the symmetry types that hold, each with one transform."""
-    holding = [
+    candidates = symmetry_candidates(a.centroid, b.centroid, group_center, axes, limit)
+    others = [
         (kind, params)
-        for kind, params in symmetry_candidates(a.centroid, b.centroid, group_center, axes, limit)
-        if _chamfer(a, b, kind, params) < limit
+        for kind, params in candidates
+        if kind != "ROT_SYM" and _chamfer(a, b, kind, params, limit) < limit
     ]
-    out = []
-    rotations = [params for kind, params in holding if kind == "ROT_SYM"]
-    if rotations:
-        # the smallest angle (rounded, so near-ties go to the earlier axis) is the
-        # generator of a ring of parts: 90 degrees between neighbouring legs, not 180
-        out.append(("ROT_SYM", min(rotations, key=lambda params: round(float(params[6]), 6))))
-    return out + [(kind, params) for kind, params in holding if kind != "ROT_SYM"]
+    # the smallest angle (rounded, so near-ties go to the earlier axis) is the generator
+    # of a ring of parts, 90 degrees between neighbouring legs, not 180: the rotations
+    # are tried in that order and the first that holds wins
+    rotations = sorted(
+        (params for kind, params in candidates if kind == "ROT_SYM"), key=lambda p: round(float(p[6]), 6)
+    )
+    best = next((params for params in rotations if _chamfer(a, b, "ROT_SYM", params, limit) < limit), None)
+    return ([] if best is None else [("ROT_SYM", best)]) + others
 
 
 def detect_relations(tree, **options):

@@ -1,8 +1,9 @@
 """HDF5 shards: the preprocessed shapes DSG-Net trains on, with a manifest.
 
 A shard set is a folder holding ``manifest.json`` and a few HDF5 files of at most
-``shapes_per_shard`` shapes each (``shard-00000-<sha8>.h5``; the suffix is the start of
-the file's sha256, so a rewrite never overwrites a file the old manifest lists). Per
+``shapes_per_shard`` shapes and, optionally, about ``shard_bytes`` bytes each
+(``shard-00000-<sha8>.h5``; the suffix is the start of the file's sha256, so a rewrite
+never overwrites a file the old manifest lists). Per
 shape a shard holds its id, its StructureNet tree JSON, its node boxes and, per leaf
 part, the ACAP feature ``(5402, 9)``, the part centre, the registered template vertices
 and the registration report. Arrays of all shapes of a shard are concatenated with
@@ -18,6 +19,7 @@ offset tables, so one shape is a few slices: O(1) random access. See ``docs/shar
   percentiles (``acapkit inspect``).
 """
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -99,6 +101,25 @@ class ShapeRecord:
 
 
 # -- JSON ---------------------------------------------------------------------------------
+
+
+class WriteError(InputError):
+    """A file could not be written (a full disk, a read-only folder, a quota).
+
+    Nothing is wrong with the input: what was written before is kept, and the same run
+    goes on from there once there is room. Picklable, so it crosses process pools.
+    """
+
+    def __reduce__(self):
+        return type(self), (self.source, self.reason)
+
+
+def write_output(path, write, mode="w"):
+    """:func:`acapkit.fileio.write_atomic`, failing with a :class:`WriteError` naming ``path``."""
+    try:
+        write_atomic(path, write, mode=mode)
+    except OSError as exc:
+        raise WriteError(path, f"cannot write ({exc.strerror or exc})") from None
 
 
 def _json_default(value):
@@ -242,7 +263,10 @@ class ShardWriter:
     semantics : str            name of the label set the semantic ids refer to
     template_sha256 : str      ``get_template().sha256`` of the template the features use
     stage_params : dict        JSON parameters of the stages that made the records
-    shapes_per_shard : int     bounds each file's size
+    shapes_per_shard : int     at most this many shapes per file
+    shard_bytes : int or None  a file also ends before a shape that would take its part
+                               arrays (features and vertices, uncompressed) past this;
+                               each file holds at least one shape
     feature_dtype : "float32" or "float16"
     compression : "none" or "gzip"   filter of the per-part chunks (:data:`COMPRESSIONS`)
     buffer_bytes : int         records beyond this many bytes are spilled to a staging
@@ -253,7 +277,7 @@ class ShardWriter:
     """
 
     def __init__(self, out_dir, *, category, semantics, template_sha256, stage_params, shapes_per_shard=256,
-                 feature_dtype="float32", compression="none", buffer_bytes=1 << 30):  # fmt: skip
+                 feature_dtype="float32", compression="none", buffer_bytes=1 << 30, shard_bytes=None):  # fmt: skip
         self.out_dir = os.fspath(out_dir)
         if feature_dtype not in FEATURE_DTYPES:
             raise InputError("feature_dtype", f"must be one of {', '.join(FEATURE_DTYPES)}, got {feature_dtype!r}")
@@ -261,6 +285,8 @@ class ShardWriter:
             raise InputError("compression", f"must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
         if int(shapes_per_shard) < 1:
             raise InputError("shapes_per_shard", f"must be at least 1, got {shapes_per_shard}")
+        if shard_bytes is not None and not shard_bytes > 0:
+            raise InputError("shard_bytes", f"must be positive, got {shard_bytes}")
         try:
             to_json(stage_params)
         except (TypeError, ValueError) as exc:
@@ -276,6 +302,7 @@ class ShardWriter:
         }
         self.stage_params = stage_params
         self.shapes_per_shard = int(shapes_per_shard)
+        self.shard_bytes = shard_bytes
         self.buffer_bytes = int(buffer_bytes)
         self._records = {}  # shape_id -> ShapeRecord, or the path of its spilled copy
         self._counts = {}  # shape_id -> (parts, nodes)
@@ -318,7 +345,7 @@ class ShardWriter:
                     _save_spill(path, rec)
                     self._records[sid] = path
         except OSError as exc:
-            raise InputError(self.out_dir, f"cannot spill buffered records to disk ({exc.strerror or exc})") from None
+            raise WriteError(self.out_dir, f"cannot spill buffered records to disk ({exc.strerror or exc})") from None
         self._held = 0
 
     def close(self, splits):
@@ -331,10 +358,11 @@ class ShardWriter:
         Raises
         ------
         InputError
-          A shape without a split or with an unknown one, or a write that fails (a full
-          disk, a read-only folder): the message names the folder and the reason; the
-          folder then holds what it held before, and the writer keeps its records, so
-          ``close`` can be called again once there is room.
+          A shape without a split or with an unknown one.
+        WriteError
+          A write that fails (a full disk, a read-only folder): the message names the
+          folder and the reason; the folder then holds what it held before, and the
+          writer keeps its records, so ``close`` can be called again once there is room.
         """
         if self._closed:
             raise InputError(self.out_dir, "the writer is closed")
@@ -345,11 +373,13 @@ class ShardWriter:
             if value not in SPLITS:
                 raise InputError(f"shape {sid}", f"split must be one of {', '.join(SPLITS)}, got {value!r}")
             split[sid] = value
-        temps = []
+        temps, placed = [], []
+        old = _previous_files(self.out_dir)
         try:
             entries = []
-            for k, lo in enumerate(range(0, len(ids), self.shapes_per_shard)):
-                chunk = ids[lo : lo + self.shapes_per_shard]
+            part_bytes = part_nbytes(self.header["feature_dtype"])
+            sizes = [self._counts[sid][0] * part_bytes for sid in ids]
+            for k, chunk in enumerate(cut_shards(ids, sizes, self.shapes_per_shard, self.shard_bytes)):
                 tmp = os.path.join(self.out_dir, f".shard-{k:05d}.h5.tmp.{os.getpid()}")
                 temps.append(tmp)
                 records = (self._load(sid) for sid in chunk)
@@ -360,13 +390,17 @@ class ShardWriter:
                                 "bytes": os.path.getsize(tmp), "shapes": len(chunk), "parts": parts,
                                 "nodes": nodes, "shape_ids": chunk})  # fmt: skip
             manifest = self._manifest(entries, split)
-            old = _previous_files(self.out_dir)
             for tmp, shard in zip(temps, entries):
                 os.replace(tmp, os.path.join(self.out_dir, shard["file"]))
+                placed.append(shard["file"])
             text = json.dumps(manifest, indent=1, ensure_ascii=False) + "\n"
             write_atomic(os.path.join(self.out_dir, MANIFEST), lambda fh: fh.write(text))
         except OSError as exc:
-            raise InputError(self.out_dir, f"cannot write shards ({exc.strerror or exc}); "
+            # the old manifest still stands: take back the new shards it does not list
+            for name in set(placed) - old:
+                with contextlib.suppress(OSError):
+                    os.remove(os.path.join(self.out_dir, name))
+            raise WriteError(self.out_dir, f"cannot write shards ({exc.strerror or exc}); "
                                            "the folder keeps what it held before") from None  # fmt: skip
         finally:
             for tmp in temps:
@@ -408,6 +442,35 @@ class ShardWriter:
             "shards": shards,
             "split": split,
         }
+
+
+def part_nbytes(feature_dtype="float32"):
+    """Bytes of one part's arrays in a shard: its feature and its vertices (float32)."""
+    return N_VERTICES * (len(CHANNELS) * np.dtype(feature_dtype).itemsize + 3 * 4)
+
+
+def cut_shards(ids, sizes, max_shapes, max_bytes=None):
+    """Cut sorted shape ids into consecutive runs, one per shard file.
+
+    Parameters
+    ----------
+    ids : list of str          sorted
+    sizes : list of int        bytes of each shape
+    max_shapes : int           a run ends at this many shapes,
+    max_bytes : int or None    or before a shape that would take it past this many bytes
+
+    Returns
+    -------
+    list of list of str        every run holds at least one shape
+    """
+    runs, run, held = [], [], 0
+    for sid, size in zip(ids, sizes):
+        if run and (len(run) == max_shapes or (max_bytes is not None and held + size > max_bytes)):
+            runs.append(run)
+            run, held = [], 0
+        run.append(sid)
+        held += size
+    return runs + [run] if run else runs
 
 
 def _prepare_folder(out_dir):

@@ -12,7 +12,8 @@ import os
 
 import numpy as np
 
-from acapkit.fileio import read_json, write_atomic
+from acapkit.fileio import read_json
+from acapkit.shards import write_output
 
 
 def content_key(*parts):
@@ -67,7 +68,14 @@ class StageCache:
         return arrays, info
 
     def put(self, key, arrays, meta):
-        """Store a result; ``arrays`` maps names to numpy arrays, ``meta`` is JSON data."""
+        """Store a result; ``arrays`` maps names to numpy arrays, ``meta`` is JSON data.
+
+        Raises
+        ------
+        WriteError
+          The disk is full (or the folder read-only): the entry is absent, as if never
+          computed, and every other entry is as it was.
+        """
         npz, meta_path = self._paths(key)
-        write_atomic(npz, lambda fh: np.savez(fh, **arrays), mode="wb")
-        write_atomic(meta_path, lambda fh: json.dump(meta, fh, sort_keys=True))
+        write_output(npz, lambda fh: np.savez(fh, **arrays), mode="wb")
+        write_output(meta_path, lambda fh: json.dump(meta, fh, sort_keys=True))

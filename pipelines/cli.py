@@ -8,9 +8,13 @@ import click
 from acapkit.cli import main
 from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
+from acapkit.shards import WriteError
 from pipelines import executors
-from pipelines.preprocess import CACHE_DIR, find_shapes, preprocess
+from pipelines.preprocess import CACHE_DIR, SHARD_MB, find_shapes, preprocess
 from pipelines.stages import Params
+
+#: Exit status when an output cannot be written (sysexits' EX_IOERR); bad input exits 1.
+WRITE_FAILED = 74
 
 
 @main.command(name="preprocess")
@@ -23,8 +27,11 @@ from pipelines.stages import Params
 @click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask), e.g. tcp://host:8786.")
 @click.option("--category", default=None, help="Label set (Chair, Table, StorageFurniture, Lamp, SynChair) "
               "[default: guessed from each shape's root].")
+@click.option("--shard-size-mb", "shard_mb", type=click.FloatRange(min=0, min_open=True), default=SHARD_MB,
+              show_default=True, help="Start a new shard before a shape that would take the part arrays "
+              "past this many MiB (at most 256 shapes per shard either way).")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
-def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, quiet):
+def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, shard_mb, quiet):
     """Turn PartNet-format shape folders into HDF5 shards for training.
 
     INPUT_DIR holds one folder per shape (result_after_merging.json or result.json plus
@@ -38,6 +45,9 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     stopped at any moment restarts where it was, and an unchanged re-run rewrites
     byte-identical shards. About 1-2 s per registered part per core; template-topology
     parts (SynChair) cost milliseconds.
+
+    Exits 1 on bad input, 74 when an output cannot be written (a full disk): the work
+    finished so far is kept, and the same command resumes from it.
     """
     if executor == "dask" and not scheduler:
         raise click.UsageError("--executor dask needs --scheduler ADDRESS")
@@ -49,9 +59,11 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
         summary = preprocess(
             input_dir, out_dir, Params(category=category), workers=workers, executor=executor,
             scheduler=scheduler, progress=lambda outcome: bar.advance(),
-            log=None if quiet else (lambda line: bar.echo(line, err=True)),
+            log=None if quiet else (lambda line: bar.echo(line, err=True)), shard_mb=shard_mb,
         )  # fmt: skip
         bar.done()
+    except WriteError as exc:
+        raise _WriteFailed(f"{exc}; finished work is kept: run again (--resume) once there is room") from None
     except InputError as exc:
         raise click.ClickException(str(exc)) from None
     except OSError as exc:
@@ -60,6 +72,12 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
         _print_summary(summary, out_dir)
     if summary["shapes_written"] == 0:
         raise click.ClickException(f"{input_dir}: no shape was accepted (see {out_dir}/rejections.jsonl)")
+
+
+class _WriteFailed(click.ClickException):
+    """An output could not be written (a full disk): the input is fine, retry with room."""
+
+    exit_code = WRITE_FAILED
 
 
 def _drop_cache(out_dir):

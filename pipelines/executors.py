@@ -2,7 +2,9 @@
 
 Both executors call ``fn(item)`` for every item and hand each result to ``on_result`` as
 it arrives (in completion order); an exception inside ``fn`` becomes a result made by
-``on_error(item, exc)``, so one bad shape never stops the batch.
+``on_error(item, exc)``, so one bad shape never stops the batch. An exception that
+``on_result`` or ``on_error`` raises does stop it (a full disk stops every shape): work
+not yet started is cancelled and the exception propagates.
 """
 
 import os
@@ -28,12 +30,16 @@ def run_local(fn, items, on_result, on_error, workers=None):
         return
     with ProcessPoolExecutor(max_workers=min(workers, len(items))) as pool:
         futures = {pool.submit(fn, item): item for item in items}
-        for future in as_completed(futures):
-            try:
-                result = future.result()
-            except Exception as exc:  # the worker died or fn raised: one result per item regardless
-                result = on_error(futures[future], exc)
-            on_result(result)
+        try:
+            for future in as_completed(futures):
+                try:
+                    result = future.result()
+                except Exception as exc:  # the worker died or fn raised: one result per item regardless
+                    result = on_error(futures[future], exc)
+                on_result(result)
+        except BaseException:
+            pool.shutdown(cancel_futures=True)  # the running items finish; the queued ones never start
+            raise
 
 
 def run_dask(fn, items, on_result, on_error, scheduler):
@@ -47,12 +53,16 @@ def run_dask(fn, items, on_result, on_error, scheduler):
     try:
         futures = client.map(fn, items, pure=False)
         index = {future.key: item for future, item in zip(futures, items)}
-        for future in dask_completed(futures):
-            try:
-                result = future.result()
-            except Exception as exc:
-                result = on_error(index[future.key], exc)
-            on_result(result)
+        try:
+            for future in dask_completed(futures):
+                try:
+                    result = future.result()
+                except Exception as exc:
+                    result = on_error(index[future.key], exc)
+                on_result(result)
+        except BaseException:
+            client.cancel(futures)
+            raise
     finally:
         if client is not scheduler:
             client.close()

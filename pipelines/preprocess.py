@@ -17,7 +17,7 @@ import numpy as np
 
 from acapkit import shards
 from acapkit.errors import InputError
-from acapkit.fileio import read_json, write_atomic
+from acapkit.fileio import read_json
 from acapkit.partnet import find_result_file
 from acapkit.template import get_template
 from pipelines import executors
@@ -25,6 +25,9 @@ from pipelines.cache import content_key
 from pipelines.stages import STAGES, Params, load_record, process_shape
 
 CACHE_DIR = ".cache"
+
+#: Default bound on a shard's part arrays: 512 MiB, about 2000 parts (float32).
+SHARD_MB = 512
 
 
 def find_shapes(input_dir):
@@ -65,7 +68,7 @@ def splits_for(shape_ids, given=None, seed=0):
 
 
 def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", scheduler=None,
-               progress=None, log=None):  # fmt: skip
+               progress=None, log=None, shard_mb=SHARD_MB):  # fmt: skip
     """Preprocess every shape folder under ``input_dir`` into shards in ``out_dir``.
 
     Parameters
@@ -76,10 +79,20 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
     scheduler : str or Client       the Dask scheduler, for ``executor="dask"``
     progress : callable(outcome)    called once per shape as it finishes
     log : callable(str)             one line per rejection
+    shard_mb : float or None        a shard ends before a shape that would take its part
+                                    arrays past this many MiB (and at 256 shapes); None:
+                                    256 shapes, whatever their size
 
     Returns
     -------
     dict   the run summary (also written to ``out_dir/summary.json``)
+
+    Raises
+    ------
+    acapkit.shards.WriteError
+      A result, a shard or the manifest could not be written (a full disk): the run
+      stops; the cached results of finished shapes and the shard set already in
+      ``out_dir`` are kept as they were, and a later run resumes from them.
     """
     params = Params() if params is None else params
     start = time.perf_counter()
@@ -108,6 +121,8 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
             progress(outcome)
 
     def crashed(folder, exc):
+        if isinstance(exc, shards.WriteError):  # no room for results: no shape can finish, stop
+            raise exc
         shape_id = os.path.basename(os.path.normpath(folder))
         reason = f"{type(exc).__name__}: {exc}"
         return {"shape_id": shape_id, "status": "rejected", "key": None, "parts": 0, "timings": {},
@@ -125,7 +140,7 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
 
     rejections = [{"shape_id": o["shape_id"], **r} for o in outcomes if o["status"] != "ok" for r in o["rejections"]]
     text = "".join(json.dumps(r, sort_keys=True) + "\n" for r in rejections)
-    write_atomic(os.path.join(out_dir, "rejections.jsonl"), lambda fh: fh.write(text))
+    shards.write_output(os.path.join(out_dir, "rejections.jsonl"), lambda fh: fh.write(text))
 
     write_start = time.perf_counter()
     manifest = None
@@ -137,6 +152,7 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
             semantics=category,
             template_sha256=get_template().sha256,
             stage_params=params.to_json(),
+            shard_bytes=None if shard_mb is None else int(shard_mb * 2**20),
         )
         for outcome in accepted:
             writer.add(_record(cache_root, outcome, synchair.get(outcome["shape_id"], {})))
@@ -146,7 +162,9 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
 
     summary = _summary(outcomes, rejections, time.perf_counter() - start, write_seconds)
     summary["shards"] = 0 if manifest is None else len(manifest.get("shards", []))
-    write_atomic(os.path.join(out_dir, "summary.json"), lambda fh: json.dump(summary, fh, indent=1, sort_keys=True))
+    shards.write_output(
+        os.path.join(out_dir, "summary.json"), lambda fh: json.dump(summary, fh, indent=1, sort_keys=True)
+    )
     return summary
 
 

@@ -21,7 +21,7 @@ from acapkit.template import get_template
 from pipelines.cache import StageCache, content_key, folder_key
 
 #: Bumped whenever a stage changes what it computes: old cache entries then miss.
-PIPELINE_VERSION = "2"
+PIPELINE_VERSION = "3"
 
 STAGES = ("ingest", "validate", "register", "encode", "relations")
 

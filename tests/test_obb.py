@@ -3,7 +3,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from acapkit.errors import InputError
-from acapkit.obb import UNIT_CORNERS, Box, canonical_frame, fit_obb, pca_obb
+from acapkit.obb import UNIT_CORNERS, Box, canonical_frame, fit_obb, hull_points, pca_obb, sorted_unique
 from acapkit.template import get_template
 
 
@@ -120,3 +120,26 @@ def test_bad_box_parameters():
     with pytest.raises(InputError, match="rotation"):
         Box.from_matrix(np.diag([1.0, 1.0, -1.0, 1.0]))
     assert UNIT_CORNERS.shape == (8, 3)
+
+
+def test_sorted_unique_is_numpy_unique(rng):
+    p = np.round(rng.normal(size=(500, 3)), 1)  # many repeated rows
+    p = np.concatenate([p, p[:50], [[0.0, 0.0, 0.0], [-0.0, 0.0, 0.0]]])
+    np.testing.assert_array_equal(sorted_unique(p), np.unique(p, axis=0))
+    assert sorted_unique(np.zeros((0, 3))).shape == (0, 3)
+
+
+def test_boxes_from_hull_points_are_the_boxes_of_all_points(rng):
+    parts = [box_surface_points(random_box(rng), 400, rng) for _ in range(3)]
+    for p in parts:
+        hull = hull_points(p)
+        assert len(hull) < len(p)
+        np.testing.assert_allclose(fit_obb(hull).to_structurenet(), fit_obb(p).to_structurenet(), atol=1e-12)
+    # a parent's box: the hull of its children's hulls is the hull of all their points
+    union = hull_points(np.concatenate([hull_points(p) for p in parts]))
+    np.testing.assert_array_equal(union, hull_points(np.concatenate(parts)))
+    flat = np.c_[rng.random((200, 2)), np.zeros(200)]
+    np.testing.assert_allclose(fit_obb(hull_points(flat)).to_structurenet(), fit_obb(flat).to_structurenet(),
+                               atol=1e-12)  # fmt: skip
+    line = np.c_[rng.random(30), np.zeros((30, 2))]
+    np.testing.assert_array_equal(hull_points(line), sorted_unique(line))

@@ -137,3 +137,50 @@ def test_read_shape_dispatches_on_folder_or_file(tmp_path):
     assert not read_shape(EXAMPLE).has_geometry
     with pytest.raises(InputError, match="no such file or folder"):
         read_shape(tmp_path / "missing")
+
+
+@pytest.mark.parametrize(
+    "text, vertices, faces",
+    [
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 9 9 9\nf 1 2 3\n", 4, [[0, 1, 2]]),  # an unused vertex is kept
+        ("v 0 0 0 1 0 0\nv 1 0 0 1 0 0\nv 0 1 0 1 0 0\nf -3 -2 -1\n", 3, [[0, 1, 2]]),  # colours, relative
+        ("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3//1 4\n", 4, [[0, 1, 2], [0, 2, 3]]),
+        ("o a\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\no b\nv 5 0 0\nv 6 0 0\nv 5 1 0\nusemtl m\nf -3 -2 -1 # c\r\n",
+         6, [[0, 1, 2], [3, 4, 5]]),
+    ],
+)
+def test_obj_files_are_read_in_file_order(tmp_path, text, vertices, faces):
+    import trimesh
+
+    from acapkit.meshio import load_mesh
+
+    path = tmp_path / "part.obj"
+    path.write_text(text)
+    v, f = load_mesh(path)
+    assert v.shape == (vertices, 3) and f.tolist() == faces
+    if "usemtl" not in text and "/" not in text:  # trimesh splits materials, mixes up v/vt/vn forms
+        mesh = trimesh.load(path, process=False, maintain_order=True, force="mesh")
+        np.testing.assert_array_equal(v, mesh.vertices)
+        assert {tuple(np.roll(t, -int(np.argmin(t)))) for t in f} == {
+            tuple(np.roll(t, -int(np.argmin(t)))) for t in mesh.faces
+        }
+
+
+@pytest.mark.parametrize(
+    "text, reason",
+    [
+        ("v 0 0 0\nv 1 0 0\n", "no triangles in file"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n", "a face refers to a vertex out of range (the file has 3)"),
+        ("v 0 0 0\nv 1 0 x\nv 0 1 0\nf 1 2 3\n", "malformed vertex line"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2\n", "a face with 2 vertices"),
+        ("v 0 0 0\nv 1 0 0\nv 0 1 nan\nf 1 2 3\n", "1 vertices have NaN or infinite coordinates"),
+    ],
+)
+def test_bad_obj_files_name_the_file_and_reason(tmp_path, text, reason):
+    from acapkit.meshio import load_mesh
+
+    path = tmp_path / "bad.obj"
+    path.write_text(text)
+    with pytest.raises(MeshReadError) as info:
+        load_mesh(path)
+    assert str(info.value).startswith(f"{path}: {reason}")

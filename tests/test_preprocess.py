@@ -1,3 +1,5 @@
+import dataclasses
+import errno
 import json
 import os
 import shutil
@@ -10,7 +12,9 @@ from partnet_shapes import write_chair
 from acapkit import acap, shards
 from acapkit.cli import main
 from acapkit.template import get_template
+from pipelines import cli as preprocess_cli
 from pipelines import preprocess as pp
+from pipelines.cli import WRITE_FAILED
 from pipelines.stages import Params, process_shape
 
 T = get_template()
@@ -162,3 +166,76 @@ def test_kill_minus_9_midway_then_resume_gives_the_same_shards(dataset, run, tmp
     for name in os.listdir(reference):
         if name.endswith(".h5"):
             assert (out / name).read_bytes() == (reference / name).read_bytes()
+
+
+def _files(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _disk_full_for(monkeypatch, wanted):
+    """Make every atomic write whose target ``wanted(path)`` accepts fail as a full disk does."""
+    real = shards.write_atomic
+
+    def write_atomic(path, write, mode="w"):
+        if not wanted(os.fspath(path)):
+            return real(path, write, mode)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), f"{path}.tmp.{os.getpid()}")
+
+    monkeypatch.setattr(shards, "write_atomic", write_atomic)
+
+
+@pytest.fixture
+def fast_cli(monkeypatch):
+    """`acapkit preprocess` with the parameters of the ``run`` fixture (its cache applies)."""
+    monkeypatch.setattr(preprocess_cli, "Params", lambda category=None: dataclasses.replace(FAST, category=category))
+
+
+def test_a_full_disk_while_caching_stops_the_run_keeps_everything_and_resumes(dataset, run, tmp_path, monkeypatch,
+                                                                                fast_cli):  # fmt: skip
+    reference, _ = run
+    root, out = tmp_path / "in", tmp_path / "out"
+    shutil.copytree(dataset, root)
+    shutil.copytree(reference, out)  # a finished set and its cache
+    with open(root / "chair_a" / "objs" / "new-3.obj", "a") as fh:
+        fh.write("# the same mesh under a new cache key: chair_a is computed again\n")
+    before = _files(out)
+    with monkeypatch.context() as patch:
+        _disk_full_for(patch, lambda path: True)
+        # two workers: the error crosses the process pool, which then stops
+        result = CliRunner().invoke(main, ["preprocess", str(root), "--out", str(out), "--workers", "2", "-q"])
+    assert result.exit_code == WRITE_FAILED, result.output
+    (line,) = result.output.strip().splitlines()  # one line: the path, the reason, what to do
+    assert line.startswith(f"Error: {out / pp.CACHE_DIR / 'shapes'}")
+    assert "cannot write (No space left on device); finished work is kept" in line and "--resume" in line
+    assert _files(out) == before  # shards, manifest and cached results as they were, no stray files
+    result = CliRunner().invoke(main, ["preprocess", str(root), "--out", str(out), "--workers", "1", "--resume", "-q"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["shapes_computed"] == 1 and summary["shapes_from_cache"] == 3
+    assert {n: b for n, b in _files(out).items() if n.endswith(".h5")} == {
+        n: b for n, b in _files(reference).items() if n.endswith(".h5")
+    }
+
+
+def test_a_full_disk_while_writing_shards_keeps_the_previous_set(dataset, run, tmp_path, monkeypatch, fast_cli):
+    reference, _ = run
+    out = tmp_path / "out"
+    shutil.copytree(reference, out)
+    before = _files(out)
+    # every shape's parts exceed 0.5 MiB: one shape per shard, files the old manifest does not list
+    args = ["preprocess", str(dataset), "--out", str(out), "--workers", "1", "-q", "--shard-size-mb", "0.5"]
+    with monkeypatch.context() as patch:
+        _disk_full_for(patch, lambda path: path.endswith("manifest.json"))  # after the shards were renamed in
+        result = CliRunner().invoke(main, args)
+    assert result.exit_code == WRITE_FAILED, result.output
+    (line,) = result.output.strip().splitlines()
+    assert line.startswith(f"Error: {out}: cannot write shards (No space left on device)")
+    assert "the folder keeps what it held before" in line
+    assert _files(out) == before
+    assert shards.open_shards(out).verify() == []
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    ds, ref = shards.open_shards(out), shards.open_shards(reference)
+    assert len(ds.manifest["shards"]) == 3 and ds.verify() == []
+    for shape_id in ref.ids:
+        assert np.array_equal(ds.get(shape_id).features, ref.get(shape_id).features)

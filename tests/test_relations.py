@@ -276,3 +276,34 @@ def test_detection_is_deterministic_and_round_trips():
     written = tree_to_structurenet(first)
     assert written == tree_to_structurenet(second)
     assert tree_to_structurenet(tree_from_structurenet(json.loads(json.dumps(written)))) == written
+
+
+@pytest.mark.parametrize("gap_factor", [0.5, 0.95, 1.05, 1.5, 2.5])
+def test_fast_adjacency_gives_the_refinement_answer(rng, gap_factor):
+    # two remeshed, unevenly triangulated plates a near-threshold gap apart, off-axis
+    from acapkit import relations
+
+    turn = Rotation.from_rotvec(rng.normal(size=3) * 0.3).as_matrix()
+    plate = trimesh.creation.box(extents=(0.4, 0.05, 0.3)).subdivide().subdivide()
+    v = np.asarray(plate.vertices) + rng.normal(scale=0.004, size=plate.vertices.shape)
+    a = relations._make_part((v @ turn.T, np.asarray(plate.faces)), None, 512, 0)
+    limit = 0.05 * a.radius
+    top = (v @ turn.T) @ turn[:, 1]
+    shift = turn[:, 1] * (top.max() - top.min() + gap_factor * limit)
+    b = relations._make_part((v @ turn.T + shift, np.asarray(plate.faces)), None, 512, 0)
+    expected = relations._surface_distance(a, b) < limit  # the reference: exact on the closest points
+    assert relations._adjacent(a, b, limit) == expected
+    assert relations._nearer_than(a, b, limit) or relations._nearer_than(b, a, limit) or not expected
+
+
+def test_chamfer_with_a_limit_is_exact_below_it_and_a_bound_above(rng):
+    from acapkit import relations
+
+    leg = box((0.05, 0.4, 0.05))
+    a = relations._make_part(leg, 0.2, 512, 0)
+    b = relations._make_part(moved(leg, np.eye(3), (0.4, 0, 0)), 0.2, 512, 0)
+    for kind, params in [("TRANS_SYM", [0.4, 0, 0]), ("TRANS_SYM", [0.4, 0.1, 0]), ("REF_SYM", [0.2, 0, 0, 0, 1, 0])]:
+        exact = relations._chamfer(a, b, kind, params)
+        for limit in (1e-3, 0.01, 0.05, 1.0):
+            fast = relations._chamfer(a, b, kind, params, limit)
+            assert fast == exact if exact < limit else limit <= fast <= exact

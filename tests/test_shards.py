@@ -449,3 +449,27 @@ def test_import_dsgnet_skips_bad_shapes_and_names_them(tmp_path):
     assert ds.ids == ["good"] and ds.split("train") == ["good"]
     empty = run("import-dsgnet", tmp_path / "nothing", "--out", tmp_path / "o2")
     assert empty.exit_code == 1 and "no such folder" in empty.output
+
+
+def test_shards_are_cut_by_bytes_as_well_as_by_shapes(tmp_path):
+    ids = ["a", "b", "c", "d", "e"]
+    assert shards.cut_shards(ids, [1, 1, 1, 1, 1], 2) == [["a", "b"], ["c", "d"], ["e"]]
+    assert shards.cut_shards(ids, [3, 1, 1, 5, 1], 9, max_bytes=4) == [["a", "b"], ["c"], ["d"], ["e"]]
+    assert shards.cut_shards([], [], 3, 4) == []
+    # each record of chair_record holds 3 to 5 parts; one part's arrays are 259,296 bytes
+    assert shards.part_nbytes() == 5402 * 48 and shards.part_nbytes("float16") == 5402 * 30
+    manifest = write_set(tmp_path / "bytes", shapes_per_shard=256, shard_bytes=8 * shards.part_nbytes())
+    sizes = [s["parts"] for s in manifest["shards"]]
+    assert all(parts <= 8 or s["shapes"] == 1 for parts, s in zip(sizes, manifest["shards"]))
+    assert sum(s["shapes"] for s in manifest["shards"]) == 5 and len(sizes) > 1
+    ds = shards.open_shards(tmp_path / "bytes")
+    assert ds.verify() == [] and sorted(ds.ids) == sorted(IDS)
+    with pytest.raises(InputError, match="shard_bytes: must be positive"):
+        write_set(tmp_path / "bad", shard_bytes=0)
+
+
+def test_write_errors_cross_process_boundaries():
+    import pickle
+
+    error = pickle.loads(pickle.dumps(shards.WriteError("out/x.npz", "cannot write (No space left on device)")))
+    assert isinstance(error, InputError) and str(error) == "out/x.npz: cannot write (No space left on device)"
