@@ -28,6 +28,8 @@ from acapkit import rotations, topology
 from acapkit.errors import InputError
 
 N_CHANNELS = 9
+#: Right-hand sides per SuperLU solve (see :meth:`ACAPReference.solve_pinned`).
+SOLVE_COLUMNS = 4
 IDENTITY_FEATURE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0])
 #: Scale of the extra normal row, times the mean one-ring edge length (authors' value).
 NORMAL_ROW_SCALE = 0.3
@@ -165,8 +167,20 @@ class ACAPReference:
     def solve(self, b):
         """Solve ``L p = b`` with vertex 0 at the origin: ``(n, c) -> (n, c)``."""
         p = np.zeros_like(b)
-        p[1:] = self.solver.solve(np.ascontiguousarray(b[1:]))
+        p[1:] = self.solve_pinned(b[1:])
         return p
+
+    def solve_pinned(self, b):
+        """Solve the pinned system (rows and columns 1..n-1): ``(n-1, c) -> (n-1, c)`` float64.
+
+        A few columns per call: SuperLU's multi-column solve slows down sharply past 4
+        (48 columns: 129 ms at once, 25 ms in fours, measured on the template).
+        """
+        b = np.asarray(b, dtype=np.float64)
+        out = np.empty(b.shape)
+        for lo in range(0, b.shape[1], SOLVE_COLUMNS):
+            out[:, lo : lo + SOLVE_COLUMNS] = self.solver.solve(np.asfortranarray(b[:, lo : lo + SOLVE_COLUMNS]))
+        return out
 
 
 def one_ring_operator(src, dst, d, n):

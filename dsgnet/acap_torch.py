@@ -32,33 +32,60 @@ class _PinnedSolve(torch.autograd.Function):
         return ctx.decoder._solve(grad), None
 
 
+class SparseOperator:
+    """A fixed sparse matrix ``A`` ``(n_out, n_in)`` as a differentiable map ``(n_in, k) -> (n_out, k)``.
+
+    On the CPU the products run in scipy (its CSR kernel is 2-3x faster than torch's
+    there, and it shares the tensors' memory); elsewhere as torch CSR tensors on the
+    device. Either way the transpose for the backward pass is built once, per device
+    and dtype, not per call.
+    """
+
+    def __init__(self, matrix):
+        self.matrix = matrix.tocsr()
+        self.shape = self.matrix.shape
+        self._cache = {}
+
+    def __call__(self, x):
+        return _SparseApply.apply(x, self)
+
+    def pair(self, device, dtype):
+        """``(A, A^T)`` for tensors on ``device`` of ``dtype``: scipy CSR on the CPU, torch CSR elsewhere."""
+        key = (str(device), dtype)
+        if key not in self._cache:
+            mats = (self.matrix, self.matrix.T.tocsr())
+            if torch.device(device).type == "cpu":
+                np_dtype = torch.empty((), dtype=dtype).numpy().dtype
+                self._cache[key] = tuple(m.astype(np_dtype) for m in mats)
+            else:
+                with warnings.catch_warnings():  # "sparse CSR support is in beta": matmul is all we use
+                    warnings.simplefilter("ignore", UserWarning)
+                    self._cache[key] = tuple(
+                        torch.sparse_csr_tensor(m.indptr, m.indices, m.data, m.shape, dtype=dtype, device=device)
+                        for m in mats
+                    )
+        return self._cache[key]
+
+
+def _sparse_product(A, x):
+    if x.device.type != "cpu":
+        return A @ x
+    y = A @ np.ascontiguousarray(x.detach().numpy())
+    return torch.from_numpy(y)
+
+
 class _SparseApply(torch.autograd.Function):
-    """``y = A x`` for a fixed sparse ``A`` (CSR, with its transpose for the backward pass)."""
+    """``y = A x`` for a :class:`SparseOperator` (its cached transpose serves the backward pass)."""
 
     @staticmethod
-    def forward(ctx, x, A, At):
+    def forward(ctx, x, op):
+        A, At = op.pair(x.device, x.dtype)
         ctx.At = At
-        return A @ x
+        return _sparse_product(A, x)
 
     @staticmethod
     def backward(ctx, grad):
-        return ctx.At @ grad, None, None
-
-
-def sparse_apply(x, A, At):
-    """``A @ x`` for a fixed sparse ``A`` (CSR) whose transpose ``At`` is given: the
-    backward pass is ``At @ grad``, with no sparse transpose per call."""
-    return _SparseApply.apply(x, A, At)
-
-
-def csr_pair(matrix, device, dtype):
-    """A scipy sparse matrix as torch CSR tensors ``(A, A^T)`` on ``device``."""
-    with warnings.catch_warnings():  # "sparse CSR support is in beta": matmul is all we use
-        warnings.simplefilter("ignore", UserWarning)
-        return tuple(
-            torch.sparse_csr_tensor(m.indptr, m.indices, m.data, m.shape, dtype=dtype, device=device)
-            for m in (matrix.tocsr(), matrix.T.tocsr())
-        )
+        return _sparse_product(ctx.At, grad), None
 
 
 class ACAPDecoder(torch.nn.Module):
@@ -84,7 +111,7 @@ class ACAPDecoder(torch.nn.Module):
             raise ValueError(f"unknown backend {backend!r}")
         self.reference = as_reference(reference)
         self.backend = backend
-        self._rhs = {}  # (device, dtype) -> CSR operator and its transpose
+        self._rhs = SparseOperator(self.reference.rhs_operator)
         self.register_buffer(
             "reference_mean",
             torch.as_tensor(self.reference.vertices.mean(axis=0)),
@@ -101,19 +128,13 @@ class ACAPDecoder(torch.nn.Module):
             raise ValueError(f"features must be (B, {self.n_vertices}, 9), got {tuple(features.shape)}")
         B, n = features.shape[:2]
         T = deformation_from_features(features)  # (B, n, 3, 3)
-        b = sparse_apply(T.reshape(B, 9 * n).T, *self._rhs_operator(T.device, T.dtype))  # (3n, B)
+        b = self._rhs(T.reshape(B, 9 * n).T)  # (3n, B)
         b = b.reshape(n, 3, B).permute(0, 2, 1).reshape(n, 3 * B)
         x = _PinnedSolve.apply(b[1:], self)
         p = torch.cat([torch.zeros_like(b[:1]), x], dim=0)
         p = p.reshape(n, B, 3).permute(1, 0, 2)
         target = self.reference_mean.to(p) if center is None else center.reshape(-1, 1, 3)
         return p - p.mean(dim=1, keepdim=True) + target.reshape(-1, 1, 3)
-
-    def _rhs_operator(self, device, dtype):
-        key = (str(device), dtype)
-        if key not in self._rhs:
-            self._rhs[key] = csr_pair(self.reference.rhs_operator, device, dtype)
-        return self._rhs[key]
 
     def _use_dense(self, device):
         return self.backend == "dense" or (self.backend == "auto" and device.type != "cpu")
@@ -126,7 +147,7 @@ class ACAPDecoder(torch.nn.Module):
                 inv = torch.linalg.inv(torch.as_tensor(A, device=b.device, dtype=torch.float64))
                 self._dense_inverse = inv = inv.to(b.dtype)
             return inv @ b
-        x = self.reference.solver.solve(np.ascontiguousarray(b.detach().cpu().double().numpy()))
+        x = self.reference.solve_pinned(b.detach().cpu().numpy())
         return torch.as_tensor(x, dtype=b.dtype, device=b.device)
 
 

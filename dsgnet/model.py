@@ -48,6 +48,7 @@ from dsgnet.modules import (
     act,
     box_points,
     kl_divergence,
+    part_squared_error,
     point_chamfer,
 )
 
@@ -130,6 +131,17 @@ class DSGNet(nn.Module):
     def normalize(self, features):
         return (features - self.feature_mean) / self.feature_std
 
+    def part_features(self, batch):
+        """The batch's ACAP features normalised and vertex-major: ``(P, V, 9) -> (V, P, 9)``.
+
+        The layout of the part VAE (see :class:`~dsgnet.modules.VertexOperator`), made
+        in one pass: ``x / std - mean / std`` written straight into the transposed layout.
+        """
+        x = batch.features.transpose(0, 1)
+        out = torch.empty(x.shape, dtype=x.dtype, device=x.device)
+        scale = 1.0 / self.feature_std
+        return torch.addcmul(-self.feature_mean * scale, x, scale, out=out)
+
     def denormalize(self, features):
         return features * self.feature_std + self.feature_mean
 
@@ -145,15 +157,18 @@ class DSGNet(nn.Module):
     def encode(self, batch, codes=None, features=None, centers=None, edges=None):
         """Root features ``(B, feat), (B, feat)`` (structure, geometry) of a batch's trees.
 
-        ``codes`` (N, n_labels + K), normalised ``features`` (P, V, 9), ``centers`` (P, 3)
-        and ``edges`` (E, 3) replace the batch's own (the cycle re-encodes decoded shapes).
+        ``codes`` (N, n_labels + K), normalised vertex-major ``features`` (V, P, 9)
+        (:meth:`part_features`), ``centers`` (P, 3) and ``edges`` (E, 3) replace the
+        batch's own (the cycle re-encodes decoded shapes).
         """
         codes = self.label_codes(batch.label, batch.instance) if codes is None else codes
-        features = self.normalize(batch.features) if features is None else features
+        features = self.part_features(batch) if features is None else features
         centers = batch.centers if centers is None else centers
         edges = batch.edges if edges is None else edges
         if not self.config.edges:
             edges = edges[:0]
+        # every part in one Enc_PG call: a leaf's condition is its own leaf code, known up front
+        part_geometry = self.part_encoder(features, centers, act(self.struct_leaf(codes[_part_nodes(batch)])))
         s_next = g_next = None
         for d in reversed(range(batch.depth)):
             lo, hi = batch.levels[d]
@@ -161,9 +176,7 @@ class DSGNet(nn.Module):
             g = s.new_zeros(hi - lo, self.config.feat)
             leaves = torch.nonzero(batch.leaf[lo:hi])[:, 0]
             if len(leaves):
-                parts = batch.part[lo + leaves]
-                f_g = self.part_encoder(features.index_select(0, parts), centers.index_select(0, parts), s[leaves])
-                g = g.index_put((leaves,), f_g)
+                g = g.index_put((leaves,), part_geometry[batch.part[lo + leaves]])
             if d + 1 < batch.depth:
                 clo, chi = batch.levels[d + 1]
                 parent = batch.parent[clo:chi] - lo
@@ -178,8 +191,10 @@ class DSGNet(nn.Module):
 
     # -- teacher-forced decoding --------------------------------------------------------
 
-    def decode(self, batch, z_s, z_g):
+    def decode(self, batch, z_s, z_g, features=None):
         """Decode codes ``(B, latent)`` along the batch's trees; the reconstruction losses.
+
+        ``features``: the batch's :meth:`part_features`, if already made.
 
         Returns
         -------
@@ -196,7 +211,8 @@ class DSGNet(nn.Module):
         fs, fg = act(self.struct_root(z_s)), act(self.geom_root(z_g))
         root_box = self.box_head(fg, fs)
         add("box", point_chamfer(box_points(root_box), gt_points[batch.roots]), batch.shape[batch.roots])
-        trace, vertex_inputs = [], []
+        trace, leaf_inputs = [], []
+        features = self.part_features(batch) if features is None else features
         for d in range(batch.depth - 1):
             lo, hi = batch.levels[d]
             clo, chi = batch.levels[d + 1]
@@ -213,20 +229,23 @@ class DSGNet(nn.Module):
             cost = point_chamfer(pts[cpos].detach(), gt_points[child][:, None])  # (nc, K)
             slot = match_children(cost, cpos)
             level = _level_losses(self, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi)
-            vertex_inputs.append(level.pop("vertex_inputs", None))
+            leaf_inputs.append(level.pop("leaf_inputs"))
             for name, (values, shapes) in level.items():
                 add(name, values, shapes)
             trace.append({"inner": inner, "cpos": cpos, "slot": slot, "sd": sd, "clo": clo, "chi": chi})
             fs, fg = _pick(sd["children"], cpos, slot), _pick(gd["children"], cpos, slot)
-        jobs = [v for v in vertex_inputs if v is not None]
-        if jobs:  # one differentiable ACAP decode for the whole batch
-            X, c, parts, shapes = (torch.cat(x) for x in zip(*jobs))
-            v = self.acap(self.denormalize(X), c)
-            add("vertex", (v - batch.vertices[parts]).pow(2).sum(-1).mean(-1), shapes)
+        # every leaf's geometry in one Dec_PG call, in part order: it lines up with the batch's features
+        X, c = self.decode_leaf_geometry(*_in_part_order(leaf_inputs))
+        shapes = batch.shape[_part_nodes(batch)]
+        add("geometry", part_squared_error(X, features) + (c - batch.centers).pow(2).sum(-1), shapes)
+        sel = torch.nonzero(batch.vertex_mask)[:, 0]
+        if batch.vertices is not None and len(sel):  # one differentiable ACAP decode for the whole batch
+            v = self.acap(self.denormalize(X.index_select(1, sel).transpose(0, 1)), c[sel])
+            add("vertex", (v - batch.vertices[sel]).pow(2).sum(-1).mean(-1), shapes[sel])
         return {name: terms[name] for name in RECON_TERMS}, trace
 
     def decode_leaf_geometry(self, geometry, structure):
-        """Dec_PG: ``(n, feat), (n, feat) -> (n, V, 9)`` normalised features, ``(n, 3)`` centres."""
+        """Dec_PG: ``(n, feat), (n, feat) -> (V, n, 9)`` normalised vertex-major features, ``(n, 3)`` centres."""
         return self.part_decoder(geometry, structure)
 
     # -- decoding without ground truth ---------------------------------------------------
@@ -254,7 +273,8 @@ class DSGNet(nn.Module):
             parts = []  # (geometry, structure) features of the leaves, decoded in one call
             root = self._decode_node(fs, fg, root_label, 0, (max_depth, max_parts), parts)
             X, c = self.decode_leaf_geometry(torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts]))
-            shapes.append({"root": root, "features": self.denormalize(X).cpu().numpy(), "centers": c.cpu().numpy()})
+            features = self.denormalize(X.transpose(0, 1)).cpu().numpy()
+            shapes.append({"root": root, "features": features, "centers": c.cpu().numpy()})
         return shapes
 
     def _decode_node(self, fs, fg, label, depth, limits, parts, leaf=False):
@@ -295,24 +315,17 @@ class DSGNet(nn.Module):
     def decode_geometry_along(self, batch, trace, z_g):
         """Leaf geometry decoded from ``z_g`` along the structure a decode traced.
 
-        Returns normalised features ``(P, V, 9)`` and centres ``(P, 3)`` for the batch's leaves.
+        Returns normalised vertex-major features ``(V, P, 9)`` and centres ``(P, 3)`` for the batch's leaves.
         """
-        P = len(batch.centers)
-        X = z_g.new_zeros(P, batch.features.shape[1], 9)
-        c = z_g.new_zeros(P, 3)
         fg = act(self.geom_root(z_g))
+        leaf_inputs = []
         for tr in trace:
             sd, cpos, slot = tr["sd"], tr["cpos"], tr["slot"]
             gd = self.geom_decoder(fg[tr["inner"]], edges=sd["edge_list"])
             child = torch.arange(tr["clo"], tr["chi"], device=cpos.device)
-            leaves = torch.nonzero(batch.leaf[child])[:, 0]
-            if len(leaves):
-                Xl, cl = self.decode_leaf_geometry(_pick(gd["children"], cpos[leaves], slot[leaves]),
-                                                   _pick(sd["children"], cpos[leaves], slot[leaves]))  # fmt: skip
-                parts = batch.part[child[leaves]]
-                X, c = X.index_put((parts,), Xl), c.index_put((parts,), cl)
+            leaf_inputs.append(_leaf_inputs(batch, gd, sd, child, cpos, slot))
             fg = _pick(gd["children"], cpos, slot)
-        return X, c
+        return self.decode_leaf_geometry(*_in_part_order(leaf_inputs))
 
     def traced_structure(self, batch, trace):
         """Soft label codes ``(N, n_labels + K)`` and predicted relations ``(E, 3)`` of a traced decode.
@@ -359,10 +372,11 @@ class DSGNet(nn.Module):
         (name -> (B,) per shape, detached).
         """
         w = self.config.weights
-        s_root, g_root = self.encode(batch)
+        features = self.part_features(batch)
+        s_root, g_root = self.encode(batch, features=features)
         z_s, mu_s, logvar_s = self.struct_sampler(s_root, None if noise is None else noise[:, 0])
         z_g, mu_g, logvar_g = self.geom_sampler(g_root, None if noise is None else noise[:, 1])
-        terms, trace = self.decode(batch, z_s, z_g)
+        terms, trace = self.decode(batch, z_s, z_g, features)
         terms["kl_s"] = kl_divergence(mu_s, logvar_s)
         terms["kl_g"] = kl_divergence(mu_g, logvar_g)
         if self.config.cycle and pair_batch is not None and batch.n_shapes > 1:
@@ -442,7 +456,8 @@ def match_children(cost, cpos):
 
 
 def _level_losses(model, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi):
-    """The loss terms of one level: name -> (values, shape index of each value)."""
+    """The loss terms of one level: name -> (values, shape index of each value), and
+    ``leaf_inputs``, the level's leaves for Dec_PG."""
     out = {}
     n, K = sd["exists"].shape
     shapes_c = batch.shape[child]
@@ -478,15 +493,31 @@ def _level_losses(model, batch, sd, gd, pts, gt_points, child, cpos, crank, slot
         if adj.any():
             d2 = (own[a[adj]][:, :, None] - own[b[adj]][:, None]).pow(2).sum(-1)
             out["adj"] = (d2.flatten(1).min(dim=1).values, shapes_c[a[adj]])
-    leaves = torch.nonzero(batch.leaf[child])[:, 0]
-    if len(leaves):
-        X, c = model.decode_leaf_geometry(_pick(gd["children"], cpos[leaves], slot[leaves]),
-                                          _pick(sd["children"], cpos[leaves], slot[leaves]))  # fmt: skip
-        parts = batch.part[child[leaves]]
-        err = (X - model.normalize(batch.features[parts])).pow(2).mean((1, 2))
-        out["geometry"] = (err + (c - batch.centers[parts]).pow(2).sum(-1), shapes_c[leaves])
-        vm = batch.vertex_mask[parts]
-        if batch.vertices is not None and vm.any():  # decoded once per batch, in decode()
-            sel = torch.nonzero(vm)[:, 0]  # index_select: its backward is a plain index_add
-            out["vertex_inputs"] = (X.index_select(0, sel), c.index_select(0, sel), parts[sel], shapes_c[leaves][sel])
+    out["leaf_inputs"] = _leaf_inputs(batch, gd, sd, child, cpos, slot)  # decoded once per batch, in decode()
     return out
+
+
+def _leaf_inputs(batch, gd, sd, child, cpos, slot):
+    """The level's leaves for Dec_PG: geometry and structure features ``(l, feat)``, part rows ``(l,)``."""
+    leaves = torch.nonzero(batch.leaf[child])[:, 0]
+    g = _pick(gd["children"], cpos[leaves], slot[leaves])
+    return g, _pick(sd["children"], cpos[leaves], slot[leaves]), batch.part[child[leaves]]
+
+
+def _in_part_order(leaf_inputs):
+    """Concatenate per-level :func:`_leaf_inputs` and sort them by part: ``(P, feat), (P, feat)``.
+
+    Every part is a leaf of exactly one level, so the part rows are a permutation of 0..P-1.
+    """
+    g, s, parts = (torch.cat(x) for x in zip(*leaf_inputs))
+    rows = torch.empty_like(parts)
+    rows[parts] = torch.arange(len(parts), device=parts.device)
+    return g.index_select(0, rows), s.index_select(0, rows)
+
+
+def _part_nodes(batch):
+    """``(P,)`` long: the node row of each part (parts and leaves are one to one)."""
+    leaves = torch.nonzero(batch.leaf)[:, 0]
+    nodes = torch.empty_like(leaves)
+    nodes[batch.part[leaves]] = leaves
+    return nodes

@@ -14,7 +14,7 @@ from torch.nn import functional as F
 
 from acapkit import topology
 from acapkit.template import SEGMENTS, box_mesh, get_template
-from dsgnet.acap_torch import csr_pair, sparse_apply
+from dsgnet.acap_torch import SparseOperator
 
 #: LeakyReLU slope (StructureNet's MLPs use LeakyReLU; the paper: no batch norm).
 SLOPE = 0.1
@@ -66,24 +66,34 @@ def grid_pooling(coarse_segments=SEGMENTS // 2):
     return down.tocsr(), up
 
 
-class VertexOperator:
+class VertexOperator(SparseOperator):
     """A fixed sparse ``(Vo, Vi)`` map over the vertices of every part.
 
     Applied to *vertex-major* features, ``(Vi, P, C) -> (Vo, P, C)``: that layout is one
-    contiguous ``(Vi, P * C)`` matrix, so no transpose is copied around the product, and
-    the backward pass uses a cached transpose (CSR, per device and dtype).
+    contiguous ``(Vi, P * C)`` matrix, so no transpose is copied around the product.
     """
 
-    def __init__(self, matrix):
-        self.matrix = matrix.tocsr()
-        self._torch = {}
-
     def __call__(self, x):
-        key = (str(x.device), x.dtype)
-        if key not in self._torch:
-            self._torch[key] = csr_pair(self.matrix, x.device, x.dtype)
         V, P, C = x.shape
-        return sparse_apply(x.reshape(V, P * C), *self._torch[key]).reshape(-1, P, C)
+        return super().__call__(x.reshape(V, P * C)).reshape(-1, P, C)
+
+
+def narrow_linear(layer, x):
+    """``layer(x)`` for an ``nn.Linear`` with few channels applied to many rows.
+
+    On the CPU the GEMM runs 2-3x below memory speed when the inner dimension is 8 or
+    9 (the part VAE's channels); pairing rows, ``x`` as ``(n/2, 2 c_in)`` times
+    ``diag(W^T, W^T)``, doubles it for the same result (measured here: 294k rows of 8
+    channels, 4.3 ms instead of 9.6 forward and 3.7 instead of 12 for the weight's gradient).
+    """
+    n = x.numel() // x.shape[-1]
+    if n % 2 or x.device.type != "cpu":
+        return layer(x)
+    w = layer.weight.t()
+    pair = torch.block_diag(w, w)
+    rows = x.reshape(n // 2, 2 * x.shape[-1])
+    y = rows @ pair if layer.bias is None else torch.addmm(layer.bias.repeat(2), rows, pair)
+    return y.reshape(*x.shape[:-1], layer.out_features)
 
 
 class MeshConv(nn.Module):
@@ -91,6 +101,8 @@ class MeshConv(nn.Module):
 
     Shapes: vertex-major ``(V, P, c_in) -> (V, P, c_out)``. The neighbour mean is taken
     on whichever of ``x`` and ``W_n x`` has fewer channels (they commute).
+    :meth:`pooled` and :meth:`unpooled` evaluate the same convolution next to a change
+    of resolution without materialising the full-resolution result.
     """
 
     def __init__(self, c_in, c_out, operator):
@@ -101,18 +113,39 @@ class MeshConv(nn.Module):
 
     def forward(self, x):
         if self.neighbors.out_features < x.shape[-1]:
-            return self.own(x) + self.mean(self.neighbors(x))
-        return self.own(x) + self.neighbors(self.mean(x))
+            return narrow_linear(self.own, x) + self.mean(narrow_linear(self.neighbors, x))
+        return narrow_linear(self.own, x) + narrow_linear(self.neighbors, self.mean(x))
+
+    def pooled(self, x, pool):
+        """``D conv(x)``: the convolution averaged onto the coarse vertices (a strided convolution).
+
+        ``pool`` is ``[D ; D M]`` (:attr:`MeshPyramid.pool`); as ``D`` averages,
+        ``D conv(x) = W_s (D x) + W_n (D M x) + b``: one sparse product over the fine
+        vertices, the weights applied at the coarse ones. ``(V, P, c_in) -> (Vc, P, c_out)``.
+        """
+        own, neighbors = pool(x).chunk(2)
+        return narrow_linear(self.own, own) + narrow_linear(self.neighbors, neighbors)
+
+    def unpooled(self, h, unpool):
+        """``conv(U h)`` for coarse features ``h``: ``(Vc, P, c_in) -> (V, P, c_out)``.
+
+        ``unpool`` is ``[U, M U]`` (:attr:`MeshPyramid.unpool`); as ``U`` interpolates,
+        ``conv(U h) = U (W_s h + b) + M U (W_n h)``: the weights applied at the coarse
+        vertices, one sparse product to the fine ones. The same function as
+        ``self(U h)``, with no full-resolution intermediate.
+        """
+        return unpool(torch.cat([narrow_linear(self.own, h), narrow_linear(self.neighbors, h)]))
 
 
 class PartEncoder(nn.Module):
     """Enc_PG: ``([X ; c], f^S) -> f^G``: two mesh convolutions, then fully connected.
 
-    The first convolution runs on the template, the second on the half-resolution cube
-    after pooling (:func:`grid_pooling`), so the fully connected layer sees 1352
-    vertices instead of 5402 (4x fewer weights and flops, the bulk of the part VAE).
+    The first convolution is strided onto the half-resolution cube (:meth:`MeshConv.pooled`),
+    the second runs there, so the fully connected layer sees 1352 vertices instead of
+    5402 (4x fewer weights and flops, the bulk of the part VAE) and only one sparse
+    product touches the full resolution.
 
-    Shapes: features ``(P, V, 9)`` (normalised), centres ``(P, 3)``, condition
+    Shapes: vertex-major normalised features ``(V, P, 9)``, centres ``(P, 3)``, condition
     ``(P, cond)`` -> ``(P, feat)``.
     """
 
@@ -126,17 +159,17 @@ class PartEncoder(nn.Module):
         self.out = nn.Linear(hidden + 3 + cond, feat)
 
     def forward(self, features, centers, cond):
-        x = features.transpose(0, 1).contiguous()  # vertex-major (V, P, 9)
-        h = act(self.conv2(self.pyramid.down(act(self.conv1(x)))))
-        h = act(self.flat(h.transpose(0, 1).reshape(len(features), -1)))
+        h = act(self.conv2(act(self.conv1.pooled(features, self.pyramid.pool))))
+        h = act(self.flat(h.transpose(0, 1).reshape(len(centers), -1)))
         return act(self.out(torch.cat([h, centers, cond], dim=-1)))
 
 
 class PartDecoder(nn.Module):
     """Dec_PG: ``(f^G, f^S) -> (X, c)``: fully connected, then two mesh convolutions
-    (on the half-resolution cube, then, unpooled, on the template).
+    (on the half-resolution cube, then, unpooled, on the template: :meth:`MeshConv.unpooled`).
 
-    Shapes: ``(P, feat), (P, cond) -> (P, V, 9)`` normalised features, ``(P, 3)`` centres.
+    Shapes: ``(P, feat), (P, cond) ->`` vertex-major normalised features ``(V, P, 9)``,
+    centres ``(P, 3)``.
     """
 
     def __init__(self, pyramid, cond, feat, channels=(8, 8), hidden=256):
@@ -152,43 +185,83 @@ class PartDecoder(nn.Module):
     def forward(self, feat, cond):
         x = torch.cat([feat, cond], dim=-1)
         h = act(self.flat(act(self.inp(x)))).reshape(len(x), self.pyramid.n_coarse, self.c2)
-        h = self.pyramid.up(act(self.conv1(h.transpose(0, 1).contiguous())))  # vertex-major
-        return self.conv2(h).transpose(0, 1), self.center(x)
+        h = act(self.conv1(h.transpose(0, 1).contiguous()))
+        return self.conv2.unpooled(h, self.pyramid.unpool), self.center(x)
 
 
 class MeshPyramid:
-    """The operators the part VAE shares: neighbour means on the template and on the
-    half-resolution cube, and pooling between them (:class:`VertexOperator`, not parameters)."""
+    """The operators the part VAE shares (:class:`VertexOperator`, not parameters).
+
+    ``fine``, ``coarse``: neighbour means ``M`` on the template and on the half-resolution
+    cube; ``pool = [D ; D M]`` ``(2 Vc, V)`` and ``unpool = [U, M U]`` ``(V, 2 Vc)``, the
+    pooling of :func:`grid_pooling` fused with the template's neighbour mean.
+    """
 
     def __init__(self):
         t = get_template()
         cv, cf = box_mesh(SEGMENTS // 2)
-        self.fine = VertexOperator(mesh_mean_operator(t.vertices, t.faces))
+        mean = mesh_mean_operator(t.vertices, t.faces)
+        down, up = grid_pooling()
+        self.fine = VertexOperator(mean)
         self.coarse = VertexOperator(mesh_mean_operator(cv, cf))
-        self.down, self.up = (VertexOperator(m) for m in grid_pooling())
+        self.pool = VertexOperator(sparse.vstack([down, down @ mean]))
+        self.unpool = VertexOperator(sparse.hstack([up, mean @ up]))
         self.n_coarse = len(cv)
 
 
-def message_pass(h, edges, op, n_types):
+class _ScatterMax(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, values, index, n):
+        index = index.contiguous()  # a strided index (a column of an edge list) takes a 20x slower kernel
+        out = values.new_zeros(n, values.shape[1])
+        out = out.scatter_reduce(0, index[:, None].expand_as(values), values, reduce="amax", include_self=False)
+        won = (values == out.index_select(0, index)).to(values.dtype)
+        ties = torch.zeros_like(out).index_add_(0, index, won)
+        if (ties > 1).any():
+            won = won / ties.index_select(0, index)
+        ctx.save_for_backward(index, won)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        index, share = ctx.saved_tensors
+        return grad.index_select(0, index) * share, None, None
+
+
+def scatter_max(values, index, n):
+    """Row-wise max of ``values`` ``(E, C)`` grouped by ``index`` ``(E,)`` into ``(n, C)``; 0 for empty groups.
+
+    ``scatter_reduce(amax, include_self=False)`` with the same gradient (split evenly
+    among ties), whose own backward pass is 20x slower than its forward on the CPU and
+    was a fifth of a training step.
+    """
+    return _ScatterMax.apply(values, index, n)
+
+
+def message_pass(h, edges, op):
     """One round of edge-conditioned messages, max-aggregated at the receiving node.
 
     Parameters
     ----------
     h : (n, hidden) float
     edges : (E, 3) long    directed (sender, receiver, type)
-    op : nn.Linear         (2 hidden + n_types) -> hidden
+    op : nn.Linear         (2 hidden + n_types) -> hidden, over [h_a ; h_b ; type one-hot]
 
     Returns
     -------
     (n, hidden) float: the largest incoming message, 0 for nodes without edges.
     """
-    out = h.new_zeros(h.shape[0], op.out_features)
     if len(edges) == 0:
-        return out
-    kind = F.one_hot(edges[:, 2], n_types).to(h.dtype)
-    msg = act(op(torch.cat([h.index_select(0, edges[:, 0]), h.index_select(0, edges[:, 1]), kind], dim=-1)))
-    index = edges[:, 1:2].expand(-1, msg.shape[1])
-    return out.scatter_reduce(0, index, msg, reduce="amax", include_self=False)
+        return h.new_zeros(h.shape[0], op.out_features)
+    # W [h_a ; h_b ; onehot(t)] + b = (W_a h)_a + (W_b h + b)_b + W_t[:, t]: the products
+    # per node, not per edge (edges outnumber nodes ~10x early in training)
+    k = h.shape[1]
+    sender = F.linear(h, op.weight[:, :k])
+    receiver = F.linear(h, op.weight[:, k : 2 * k], op.bias)
+    kind = op.weight[:, 2 * k :].t()  # (n_types, out)
+    a, b, t = edges.t().contiguous()  # contiguous indices: strided ones take slow kernels
+    msg = act(sender.index_select(0, a) + receiver.index_select(0, b) + kind.index_select(0, t))
+    return scatter_max(msg, b, h.shape[0])
 
 
 def both_directions(edges):
@@ -216,11 +289,10 @@ class ChildEncoder(nn.Module):
         directed = both_directions(edges)
         rounds = [h]
         for op in self.edge_ops:
-            h = message_pass(h, directed, op, self.n_types)
+            h = message_pass(h, directed, op)
             rounds.append(h)
         h = torch.cat(rounds, dim=-1)
-        pooled = h.new_zeros(n_parents, h.shape[1])
-        pooled = pooled.scatter_reduce(0, parent[:, None].expand(-1, h.shape[1]), h, reduce="amax", include_self=False)
+        pooled = scatter_max(h, parent, n_parents)
         if extra is not None:
             pooled = torch.cat([pooled, extra], dim=-1)
         return act(self.parent(pooled))
@@ -260,8 +332,10 @@ class ChildDecoder(nn.Module):
         out = {}
         if self.structure:
             out["exists"] = self.exists(h)[..., 0]
-            pair = torch.cat([h[:, :, None].expand(-1, -1, K, -1), h[:, None].expand(-1, K, -1, -1)], dim=-1)
-            logits = self.edge_exists(act(self.edge_latent(pair)))
+            # W [h_i ; h_j] + b as (W_1 h)_i + (W_2 h + b)_j: per slot, not per slot pair
+            w = self.edge_latent.weight
+            first, second = F.linear(h, w[:, : self.hidden]), F.linear(h, w[:, self.hidden :], self.edge_latent.bias)
+            logits = self.edge_exists(act(first[:, :, None] + second[:, None]))
             logits = 0.5 * (logits + logits.transpose(1, 2))
             out["edges"] = logits
             none = logits.new_zeros((0, 3), dtype=torch.long)
@@ -270,7 +344,7 @@ class ChildDecoder(nn.Module):
         flat = h.reshape(n * K, self.hidden)
         rounds = [flat]
         for op in self.edge_ops:
-            flat = message_pass(flat, edges, op, self.n_types)
+            flat = message_pass(flat, edges, op)
             rounds.append(flat)
         children = act(self.child(torch.cat(rounds, dim=-1))).reshape(n, K, -1)
         out["children"] = children
@@ -332,6 +406,31 @@ class Sampler(nn.Module):
 def kl_divergence(mu, logvar):
     """``(B, L) -> (B,)``: KL of N(mu, exp(logvar)) from N(0, I)."""
     return -0.5 * (1.0 + logvar - mu.pow(2) - logvar.exp()).sum(dim=-1)
+
+
+class _PartSquaredError(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, target):
+        d = x - target
+        ctx.save_for_backward(d)
+        V, P, C = d.shape
+        # sum over vertices as rows of one (V, P C) matrix: 2x faster than over dims (0, 2), and more exact
+        return (d * d).reshape(V, P * C).sum(0).reshape(P, C).sum(1) / (V * C)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (d,) = ctx.saved_tensors
+        g = d * (grad * (2.0 / (d.shape[0] * d.shape[2])))[None, :, None]
+        return g, (-g if ctx.needs_input_grad[1] else None)
+
+
+def part_squared_error(x, target):
+    """Mean squared difference per part of vertex-major features: ``(V, P, C), (V, P, C) -> (P,)``.
+
+    The same as ``(x - target).pow(2).mean((0, 2))`` in three passes over the features
+    instead of autograd's seven (the ACAP term runs over a million vertex rows a batch).
+    """
+    return _PartSquaredError.apply(x, target)
 
 
 # -- boxes as points ---------------------------------------------------------------------

@@ -53,7 +53,7 @@ def encode_shape(model, shape):
         s = act(model.struct_leaf(codes[i : i + 1]))
         if shape.item.leaf[i]:
             p = shape.item.part[i]
-            return s, model.part_encoder(features[p : p + 1], shape.centers[p : p + 1], s)
+            return s, model.part_encoder(features[p][:, None], shape.centers[p : p + 1], s)
         kids = [visit(k) for k in shape.children[i]]
         S, G = torch.cat([k[0] for k in kids]), torch.cat([k[1] for k in kids])
         edges, _ = shape.sibling_edges(i)
@@ -73,6 +73,7 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
     terms["box"] = terms["box"] + point_chamfer(box_points(model.box_head(fg, fs)), gt_points[:1])[0]
     item = shape.item
     mask = np.ones(len(item.centers), dtype=bool) if vertex_mask is None else np.asarray(vertex_mask)
+    features = model.normalize(shape.features)
 
     def visit(i, fs, fg):
         kids = shape.children[i]
@@ -98,10 +99,10 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
             if item.leaf[node]:
                 p = item.part[node]
                 X, c = model.decode_leaf_geometry(f_g, f_s)
-                err = (X[0] - model.normalize(shape.features[p])).pow(2).mean()
+                err = (X[:, 0] - features[p]).pow(2).mean()
                 terms["geometry"] = terms["geometry"] + err + (c[0] - shape.centers[p]).pow(2).sum()
                 if shape.vertices is not None and mask[p]:
-                    v = model.acap(model.denormalize(X), c)[0]
+                    v = model.acap(model.denormalize(X.transpose(0, 1)), c)[0]
                     terms["vertex"] = terms["vertex"] + (v - shape.vertices[p]).pow(2).sum(-1).mean()
             else:
                 visit(node, f_s, f_g)

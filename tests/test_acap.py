@@ -143,6 +143,14 @@ def test_batch_decode_equals_single():
     assert np.allclose(acap.decode(parts, chunk=2), acap.decode(parts, chunk=64))
 
 
+def test_pinned_solve_in_column_chunks_equals_one_solve(rng):
+    ref = T.acap
+    b = rng.normal(size=(len(T.vertices) - 1, 2 * acap.SOLVE_COLUMNS + 1))
+    x = ref.solve_pinned(b)
+    assert np.abs(x - ref.solver.solve(b)).max() < 1e-9 * np.abs(x).max()
+    assert np.abs(ref.laplacian[1:, 1:] @ x - b).max() < 1e-8 * np.abs(b).max()
+
+
 def test_any_reference_mesh_round_trips(rng):
     v, f = box_mesh(segments=4, half_extent=1.0)
     v = v + rng.normal(scale=0.02, size=v.shape)  # irregular triangles, negative cotangents

@@ -11,7 +11,15 @@ from acapkit.shards import open_shards
 from dsgnet import reference
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
-from dsgnet.modules import VertexOperator, grid_pooling
+from dsgnet.modules import (
+    MeshConv,
+    MeshPyramid,
+    VertexOperator,
+    grid_pooling,
+    narrow_linear,
+    part_squared_error,
+    scatter_max,
+)
 from dsgnet.train import pair_items
 
 
@@ -110,6 +118,62 @@ def test_pooling_interpolates_linear_fields_exactly():
     np.testing.assert_allclose(y.detach().numpy()[:, 1], 2 * fine, atol=1e-12)
     y.sum().backward()
     np.testing.assert_allclose(x.grad.numpy()[:, 0, 0], np.asarray(up.sum(axis=0)).ravel(), atol=1e-12)
+
+
+def test_fused_resolution_changes_equal_the_plain_convolution():
+    torch.manual_seed(0)
+    pyramid = MeshPyramid()
+    down, up = (VertexOperator(m) for m in grid_pooling())
+    conv = MeshConv(9, 8, pyramid.fine).double()
+    x = torch.randn(5402, 3, 9, dtype=torch.float64)
+    # pooled: the convolution averaged onto the coarse vertices
+    torch.testing.assert_close(conv.pooled(x, pyramid.pool), down(conv(x)))
+    # unpooled: the convolution of interpolated coarse features, with the same gradients
+    out = MeshConv(8, 9, pyramid.fine).double()
+    h = torch.randn(1352, 3, 8, dtype=torch.float64, requires_grad=True)
+    fused, plain = out.unpooled(h, pyramid.unpool), out(up(h))
+    torch.testing.assert_close(fused, plain)
+    g = torch.randn_like(plain)
+    grads = [torch.autograd.grad(y, [h, out.own.weight, out.neighbors.weight], g) for y in (fused, plain)]
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("rows, bias", [(1352 * 3, True), (1352 * 3, False), (7, True)])
+def test_narrow_linear_is_the_linear_layer(rows, bias):
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(9, 8, bias=bias).double()
+    x = torch.randn(rows, 9, dtype=torch.float64, requires_grad=True)
+    fast, plain = narrow_linear(layer, x.reshape(-1, 1, 9)).reshape(rows, 8), layer(x)
+    torch.testing.assert_close(fast, plain)
+    params = [x, *layer.parameters()]
+    for a, b in zip(torch.autograd.grad(fast.sum(), params), torch.autograd.grad((plain).sum(), params)):
+        torch.testing.assert_close(a, b)
+
+
+def test_scatter_max_matches_scatter_reduce_with_ties_and_empty_groups():
+    torch.manual_seed(0)
+    values = torch.randn(40, 5, dtype=torch.float64)
+    index = torch.randint(0, 6, (40,))
+    index[index == 4] = 0  # group 4 empty
+    values[3], index[3] = values[2], index[2]  # a tie
+    values = values.requires_grad_()
+    ours = scatter_max(values, index[:, None].expand(-1, 3)[:, 0], 6)  # strided index, as edge columns are
+    torch_ = values.new_zeros(6, 5).scatter_reduce(0, index[:, None].expand(-1, 5), values, "amax", include_self=False)
+    torch.testing.assert_close(ours, torch_)
+    assert (ours[4] == 0).all()
+    g = torch.randn(6, 5, dtype=torch.float64)
+    torch.testing.assert_close(torch.autograd.grad(ours, values, g)[0], torch.autograd.grad(torch_, values, g)[0])
+
+
+def test_part_squared_error_and_its_gradient():
+    torch.manual_seed(0)
+    x = torch.randn(50, 4, 9, dtype=torch.float64, requires_grad=True)
+    target = torch.randn(50, 4, 9, dtype=torch.float64)
+    ours, plain = part_squared_error(x, target), (x - target).pow(2).mean((0, 2))
+    torch.testing.assert_close(ours, plain)
+    g = torch.randn(4, dtype=torch.float64)
+    torch.testing.assert_close(torch.autograd.grad(ours, x, g)[0], torch.autograd.grad(plain, x, g)[0])
 
 
 # -- bad input, caught before training ----------------------------------------------------
