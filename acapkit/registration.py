@@ -69,7 +69,7 @@ class Options:
     reverse_weight: float = 1.0
     min_facing: float = 0.3
     local_model: str = "affine"
-    bent_start: float = 0.7
+    bent_start: float = 0.9
     seed: int = 0
     report_samples: int = 10000
 
@@ -485,7 +485,7 @@ def outward_normals(vertices, faces, frame):
     return normals * np.where(sign == 0, 1.0, sign)[:, None]
 
 
-def _untangle(x, level, project, max_steps=30, rings=2):
+def _untangle(x, level, project, max_steps=30, rings=3):
     """Relax fold-overs: Laplacian-smooth the vertices around inverted faces (and
     ``rings`` rings beyond), re-project them onto the target, until none is left.
 
