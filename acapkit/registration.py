@@ -31,7 +31,7 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from acapkit import acap, obb, topology
+from acapkit import acap, obb, rotations, topology
 from acapkit.errors import InputError
 from acapkit.proximity import closest_points_on_triangles, points_to_mesh_distance
 from acapkit.sample import sample_surface
@@ -687,7 +687,7 @@ def _min_rotation(a, b):
     cos = float(a @ b)
     if cos < -1.0 + 1e-9:
         return None
-    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    K = rotations.skew(v)
     return np.eye(3) + K + K @ K / (1.0 + cos)
 
 

@@ -43,7 +43,6 @@ class SparseOperator:
 
     def __init__(self, matrix):
         self.matrix = matrix.tocsr()
-        self.shape = self.matrix.shape
         self._cache = {}
 
     def __call__(self, x):

@@ -279,7 +279,6 @@ class ChildEncoder(nn.Module):
 
     def __init__(self, feat, hidden, n_extra=0, iterations=2, n_types=4):
         super().__init__()
-        self.n_types = n_types
         self.child = nn.Linear(feat, hidden)
         self.edge_ops = nn.ModuleList(nn.Linear(2 * hidden + n_types, hidden) for _ in range(iterations))
         self.parent = nn.Linear(hidden * (iterations + 1) + n_extra, feat)
@@ -314,7 +313,7 @@ class ChildDecoder(nn.Module):
 
     def __init__(self, feat, hidden, max_children=10, iterations=2, n_types=4, n_labels=None):
         super().__init__()
-        self.K, self.hidden, self.n_types = max_children, hidden, n_types
+        self.K, self.hidden = max_children, hidden
         self.slots = nn.Linear(feat, hidden * max_children)
         self.edge_ops = nn.ModuleList(nn.Linear(2 * hidden + n_types, hidden) for _ in range(iterations))
         self.child = nn.Linear(hidden * (iterations + 1), feat)
