@@ -480,6 +480,14 @@ def _prepare_folder(out_dir):
         raise InputError(out_dir, f"cannot create the shard folder ({exc.strerror or exc})") from None
     if not os.access(out_dir, os.W_OK | os.X_OK):
         raise InputError(out_dir, "the shard folder is not writable")
+    path = os.path.join(out_dir, MANIFEST)
+    if os.path.lexists(path):
+        try:
+            ours = read_json(path).get("format") == FORMAT
+        except (InputError, AttributeError):
+            ours = False
+        if not ours:
+            raise InputError(path, "is not an acapkit shard manifest: not replacing it (choose another folder)")
 
 
 def _previous_files(out_dir):
@@ -588,7 +596,7 @@ def sha256_file(path, block=1 << 20):
 # -- reading ------------------------------------------------------------------------------
 
 
-def open_shards(path, expect_template_sha256=None):
+def open_shards(path, expect_template_sha256=None, verify=True):
     """Open a shard set (the folder, or its ``manifest.json``) for reading.
 
     Parameters
@@ -597,6 +605,10 @@ def open_shards(path, expect_template_sha256=None):
     expect_template_sha256 : str, optional
       Refuse a set whose features are relative to another template
       (``get_template().sha256`` for ours).
+    verify : bool
+      Check each shard's size and sha256 against the manifest when it is first opened
+      (once per set and process, inherited by forked and spawned workers; about 1 s per
+      GB, docs/reliability.md); a damaged shard raises :class:`InputError` naming it.
 
     Returns
     -------
@@ -617,7 +629,7 @@ def open_shards(path, expect_template_sha256=None):
         raise InputError(path, f"no {MANIFEST}: not a shard folder (or its writing never finished)")
     manifest = read_json(manifest_path)
     check_manifest(manifest, manifest_path, expect_template_sha256)
-    return ShardSet(folder, manifest)
+    return ShardSet(folder, manifest, verify=verify)
 
 
 def check_manifest(manifest, source, expect_template_sha256=None):
@@ -637,10 +649,62 @@ def check_manifest(manifest, source, expect_template_sha256=None):
     missing = [k for k in ("template_sha256", "shards", "split", "feature_dtype") if k not in manifest]
     if missing:
         raise InputError(source, f"lacks {', '.join(missing)}")
+    _check_manifest_fields(manifest, source)
     if expect_template_sha256 is not None and manifest["template_sha256"] != expect_template_sha256:
         raise InputError(source, f"template sha256 {manifest['template_sha256'][:12]}... differs from the expected "
                                  f"{str(expect_template_sha256)[:12]}...: the features are relative to another "
                                  "template mesh")  # fmt: skip
+
+
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+def _check_manifest_fields(manifest, source):
+    """Raise InputError for a manifest field of the wrong type, or a shard file outside the folder."""
+    if not isinstance(manifest["template_sha256"], str):
+        raise InputError(source, "template_sha256 must be a string")
+    if manifest["feature_dtype"] not in FEATURE_DTYPES:
+        raise InputError(source, f"feature_dtype must be one of {', '.join(FEATURE_DTYPES)}, "
+                                 f"got {manifest['feature_dtype']!r}")  # fmt: skip
+    split = manifest["split"]
+    if not isinstance(split, dict) or not all(v in SPLITS for v in split.values()):
+        raise InputError(source, f"split must map shape ids to one of {', '.join(SPLITS)}")
+    if not isinstance(manifest["shards"], list):
+        raise InputError(source, "shards must be a list")
+    for k, entry in enumerate(manifest["shards"]):
+        where = f"shards[{k}]"
+        if not isinstance(entry, dict):
+            raise InputError(source, f"{where} must be an object")
+        name = entry.get("file")
+        if not isinstance(name, str) or not name.endswith(".h5") or name.startswith(".") \
+                or os.path.basename(name) != name or "\\" in name:  # fmt: skip
+            raise InputError(source, f"{where}: file {name!r} is not a shard file name in the shard folder")
+        if not isinstance(entry.get("sha256"), str) or not _SHA256.match(entry["sha256"]):
+            raise InputError(source, f"{where} ({name}): sha256 must be 64 hex digits")
+        for key in ("bytes", "shapes", "parts", "nodes"):
+            value = entry.get(key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise InputError(source, f"{where} ({name}): {key} must be a count, got {value!r}")
+        ids = entry.get("shape_ids")
+        if not isinstance(ids, list) or not all(isinstance(x, str) for x in ids) or len(ids) != entry["shapes"]:
+            raise InputError(source, f"{where} ({name}): shape_ids must be {entry['shapes']} strings")
+        missing = [x for x in ids if x not in split]
+        if missing:
+            raise InputError(source, f"{where} ({name}): shape {missing[0]} has no split")
+
+
+def remove_set(folder):
+    """Remove a shard set this toolkit wrote: ``manifest.json`` first (so nothing trusts a
+    half-removed set), then the shard files it listed. Returns the names removed."""
+    path = os.path.join(folder, MANIFEST)
+    if not os.path.isfile(path):
+        return []
+    names = sorted(_previous_files(folder))
+    os.remove(path)
+    for name in names:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(os.path.join(folder, name))
+    return [MANIFEST, *names]
 
 
 @functools.cache
@@ -689,9 +753,11 @@ class ShardSet:
     read-only, and each process opens its own.
     """
 
-    def __init__(self, folder, manifest):
+    def __init__(self, folder, manifest, verify=True):
         self.folder = folder
         self.manifest = manifest
+        self.verify_on_open = bool(verify)
+        self._verified = set()  # shards whose bytes matched the manifest (in this process or its parent)
         self.ids = []
         self._where = {}
         for k, shard in enumerate(manifest["shards"]):
@@ -758,6 +824,8 @@ class ShardSet:
             path = self.shard_path(k)
             if not os.path.isfile(path):
                 raise InputError(path, f"no such file (listed in {MANIFEST})")
+            if self.verify_on_open and k not in self._verified:
+                self._check_bytes(k, path)
             h5py = _h5py()
             try:
                 h5file = h5py.File(path, "r")
@@ -769,6 +837,22 @@ class ShardSet:
                 raise InputError(path, "belongs to another shard set (its template hash differs from the manifest's)")
             self._open[k] = shard
         return shard
+
+    def _check_bytes(self, k, path):
+        """Raise InputError naming the shard unless its size and sha256 are the manifest's."""
+        entry = self.manifest["shards"][k]
+        try:
+            size = os.path.getsize(path)
+            digest = None if size != entry["bytes"] else sha256_file(path)
+        except OSError as exc:
+            raise InputError(path, f"cannot read ({exc.strerror or exc})") from None
+        if size != entry["bytes"]:
+            raise InputError(path, f"damaged: {size} bytes, {MANIFEST} says {entry['bytes']} (truncated or "
+                                   "replaced); restore it or preprocess again")  # fmt: skip
+        if digest != entry["sha256"]:
+            raise InputError(path, f"damaged: its sha256 differs from {MANIFEST}'s (changed bytes); restore it "
+                                   "or preprocess again")  # fmt: skip
+        self._verified.add(k)
 
     def get(self, shape_id, features=True, vertices=True, feature_dtype="float32"):
         """Read one shape: a few slices of one shard, whatever the set's size.
@@ -861,10 +945,12 @@ class ShardSet:
         self.close()
 
     def __getstate__(self):  # pickled to spawned workers: no file handles
-        return {"folder": self.folder, "manifest": self.manifest}
+        return {"folder": self.folder, "manifest": self.manifest, "verify": self.verify_on_open,
+                "verified": sorted(self._verified)}  # fmt: skip
 
     def __setstate__(self, state):
-        self.__init__(state["folder"], state["manifest"])
+        self.__init__(state["folder"], state["manifest"], state.get("verify", True))
+        self._verified = set(state.get("verified", ()))
 
 
 # -- statistics ---------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 import json
 
 import numpy as np
-from click.testing import CliRunner
+from test_reliability_cli import invoke
 
 from acapkit import acap, meshio
 from acapkit.cli import main
@@ -13,9 +13,7 @@ T = get_template()
 
 
 def run(*args):
-    result = CliRunner().invoke(main, [str(a) for a in args])
-    assert "Traceback" not in result.output
-    return result
+    return invoke(main, *args)  # fails the test when an exception escapes
 
 
 def test_template_obb_encode_decode_chain(tmp_path):
@@ -98,7 +96,7 @@ def test_demo_part_writes_its_files(tmp_path):
 def test_dsgnet_info_checks_the_torch_decode():
     from dsgnet.cli import main as dsgnet_main
 
-    result = CliRunner().invoke(dsgnet_main, ["info"])
+    result = invoke(dsgnet_main, "info")
     assert result.exit_code == 0 and "max |diff|" in result.output
-    result = CliRunner().invoke(dsgnet_main, ["info", "--device", "nonsense"])
+    result = invoke(dsgnet_main, "info", "--device", "nonsense")
     assert result.exit_code == 1 and "Traceback" not in result.output

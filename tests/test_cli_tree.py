@@ -1,10 +1,11 @@
+import functools
 import json
 import os
 import re
 
 import pytest
-from click.testing import CliRunner
 from partnet_shapes import chair_hierarchy, leaf, leg_base, write_chair
+from test_reliability_cli import invoke
 
 from acapkit.cli import main
 from acapkit.parttree import read_structurenet
@@ -14,10 +15,7 @@ EXAMPLE = os.path.join(os.path.dirname(__file__), "fixtures", "structurenet_chai
 
 @pytest.fixture
 def run():
-    def invoke(*args):
-        return CliRunner().invoke(main, [str(a) for a in args])
-
-    return invoke
+    return functools.partial(invoke, main)  # fails the test when an exception escapes
 
 
 def test_show_structurenet(run):

@@ -6,8 +6,8 @@ import shutil
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 from partnet_shapes import write_chair
+from test_reliability_cli import invoke
 
 from acapkit import acap, shards
 from acapkit.cli import main
@@ -115,14 +115,14 @@ def test_changing_an_input_recomputes_only_that_shape(dataset, tmp_path):
 
 def test_cli_preprocess_and_bad_output(dataset, tmp_path):
     out = tmp_path / "cli"
-    result = CliRunner().invoke(main, ["preprocess", str(dataset), "--out", str(out), "--workers", "1", "--quiet"])
+    result = invoke(main, "preprocess", str(dataset), "--out", str(out), "--workers", "1", "--quiet")
     assert result.exit_code == 0, result.output
     assert (out / "manifest.json").exists() and result.output == ""
     blocked = tmp_path / "file"
     blocked.write_text("not a folder")
-    result = CliRunner().invoke(main, ["preprocess", str(dataset), "--out", str(blocked / "x")])
+    result = invoke(main, "preprocess", str(dataset), "--out", str(blocked / "x"))
     assert result.exit_code == 1 and "Traceback" not in result.output
-    result = CliRunner().invoke(main, ["preprocess", str(tmp_path / "nothing"), "--out", str(out)])
+    result = invoke(main, "preprocess", str(tmp_path / "nothing"), "--out", str(out))
     assert result.exit_code == 1 and "no such folder" in result.output
 
 
@@ -202,13 +202,13 @@ def test_a_full_disk_while_caching_stops_the_run_keeps_everything_and_resumes(da
     with monkeypatch.context() as patch:
         _disk_full_for(patch, lambda path: True)
         # two workers: the error crosses the process pool, which then stops
-        result = CliRunner().invoke(main, ["preprocess", str(root), "--out", str(out), "--workers", "2", "-q"])
+        result = invoke(main, "preprocess", str(root), "--out", str(out), "--workers", "2", "-q")
     assert result.exit_code == WRITE_FAILED, result.output
     (line,) = result.output.strip().splitlines()  # one line: the path, the reason, what to do
     assert line.startswith(f"Error: {out / pp.CACHE_DIR / 'shapes'}")
     assert "cannot write (No space left on device); finished work is kept" in line and "--resume" in line
     assert _files(out) == before  # shards, manifest and cached results as they were, no stray files
-    result = CliRunner().invoke(main, ["preprocess", str(root), "--out", str(out), "--workers", "1", "--resume", "-q"])
+    result = invoke(main, "preprocess", str(root), "--out", str(out), "--workers", "1", "--resume", "-q")
     assert result.exit_code == 0, result.output
     summary = json.loads((out / "summary.json").read_text())
     assert summary["shapes_computed"] == 1 and summary["shapes_from_cache"] == 3
@@ -226,14 +226,14 @@ def test_a_full_disk_while_writing_shards_keeps_the_previous_set(dataset, run, t
     args = ["preprocess", str(dataset), "--out", str(out), "--workers", "1", "-q", "--shard-size-mb", "0.5"]
     with monkeypatch.context() as patch:
         _disk_full_for(patch, lambda path: path.endswith("manifest.json"))  # after the shards were renamed in
-        result = CliRunner().invoke(main, args)
+        result = invoke(main, *args)
     assert result.exit_code == WRITE_FAILED, result.output
     (line,) = result.output.strip().splitlines()
     assert line.startswith(f"Error: {out}: cannot write shards (No space left on device)")
     assert "the folder keeps what it held before" in line
     assert _files(out) == before
     assert shards.open_shards(out).verify() == []
-    result = CliRunner().invoke(main, args)
+    result = invoke(main, *args)
     assert result.exit_code == 0, result.output
     ds, ref = shards.open_shards(out), shards.open_shards(reference)
     assert len(ds.manifest["shards"]) == 3 and ds.verify() == []

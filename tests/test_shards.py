@@ -9,7 +9,7 @@ import re
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from test_reliability_cli import invoke
 
 from acapkit import acap, deform, meshio, render, rotations, shards
 from acapkit.cli import main
@@ -26,9 +26,7 @@ LEG = "chair/chair_base/regular_leg_base/leg"
 
 
 def run(*args):
-    result = CliRunner().invoke(main, [str(a) for a in args])
-    assert "Traceback" not in result.output, result.output
-    return result
+    return invoke(main, *args)  # fails the test when an exception escapes
 
 
 def part(size, center, bend=0.0, twist=0.0):

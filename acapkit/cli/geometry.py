@@ -104,7 +104,16 @@ def encode(deformed, reference, output, consistency, quiet):
             raise InputError(deformed, f"has {len(vertices)} vertices, the reference has {len(ref_vertices)}")
         if faces.shape != ref_faces.shape or not np.array_equal(faces, ref_faces):
             raise InputError(deformed, "faces differ from the reference's (encode needs one topology)")
-        features = acap.encode(ref_vertices, ref_faces, vertices, consistency=consistency)
+        _check_deformed(deformed, vertices)
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, in one line
+                features = acap.encode(ref_vertices, ref_faces, vertices, consistency=consistency)
+        except np.linalg.LinAlgError:
+            features = None
+        if features is None or not np.isfinite(features).all():
+            big = float(np.abs(vertices).max())
+            raise InputError(deformed, f"cannot be encoded: its coordinates (up to {big:.3g}) overflow the "
+                                       "least-squares fit; scale the mesh to a sane size")  # fmt: skip
     except InputError as exc:
         raise fail(_name_input(exc, {"deformed": deformed, "reference": reference or "template"})) from None
     _save_npy(output, features)
@@ -120,21 +129,46 @@ def encode(deformed, reference, output, consistency, quiet):
               help="Put the decoded vertex mean here (default: the reference's).")
 @quiet_option
 def decode(features, reference, output, center, quiet):
-    """Decode ACAP FEATURES (.npy, (V, 9)) back into a mesh.
+    """Decode ACAP FEATURES (.npy, (V, 9), or (k, V, 9) for k parts) back into meshes.
 
+    One part writes OUTPUT; k parts write OUTPUT's stem with _000, _001, ... (out_000.obj).
     One cotangent-Laplacian solve, factorised once per reference mesh (a few ms).
     """
     try:
+        if center is not None and not np.isfinite(center).all():
+            raise InputError("--center", f"must be three finite numbers, got {' '.join(map(str, center))}")
         ref_vertices, ref_faces = _load_reference(reference)
         f = _load_npy(features)
-        vertices = acap.decode(f, reference=(ref_vertices, ref_faces), center=center)
+        if f.dtype.kind not in "iuf" or f.size == 0 or f.ndim not in (2, 3):
+            raise InputError(features, f"expected (V, 9) or (k, V, 9) numbers, got {f.dtype} {f.shape}")
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, in one line
+            vertices = acap.decode(f, reference=(ref_vertices, ref_faces), center=center)
+        if not np.isfinite(vertices).all():
+            big = float(np.abs(f).max())
+            raise InputError(features, f"decode to NaN or infinite positions (feature values up to {big:.3g} "
+                                       "overflow): not ACAP features of a mesh")  # fmt: skip
     except InputError as exc:
         raise fail(_name_input(exc, {"features": features, "reference": reference or "template"})) from None
-    try:
-        meshio.save_obj(output, vertices, ref_faces)
-    except OSError as exc:
-        raise fail(f"{output}: cannot write ({exc.strerror})") from None
-    say(quiet, f"wrote {output}: {len(vertices)} vertices")
+    meshes = [vertices] if vertices.ndim == 2 else list(vertices)
+    stem, ext = os.path.splitext(output)
+    paths = [output] if vertices.ndim == 2 else [f"{stem}_{k:03d}{ext or '.obj'}" for k in range(len(meshes))]
+    for path, mesh in zip(paths, meshes):
+        try:
+            meshio.save_obj(path, mesh, ref_faces)
+        except OSError as exc:
+            raise fail(f"{path}: cannot write ({exc.strerror})") from None
+    if len(paths) == 1:
+        say(quiet, f"wrote {output}: {len(vertices)} vertices")
+    else:
+        say(quiet, f"wrote {len(paths)} parts, {paths[0]} ... {paths[-1]}: {vertices.shape[1]} vertices each")
+
+
+def _check_deformed(path, vertices):
+    """Refuse a mesh that has no extent (every vertex at one point): it has no deformation to encode."""
+    finite = vertices[np.isfinite(vertices).all(axis=1)]
+    if len(finite) == len(vertices) and len(vertices) and np.ptp(finite, axis=0).max() == 0:
+        where = " ".join(f"{x:.6g}" for x in finite[0])
+        raise InputError(path, f"is collapsed to one point ({where}): there is no shape to encode")
 
 
 def _name_input(exc, names):
@@ -147,6 +181,8 @@ def _load_npy(path):
         raise InputError(path, "no such file")
     try:
         return np.load(path, allow_pickle=False)
+    except EOFError:
+        raise InputError(path, "is empty (0 bytes): not a .npy file") from None
     except (ValueError, OSError) as exc:
         raise InputError(path, f"not a readable .npy file ({exc})") from None
 

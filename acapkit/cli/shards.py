@@ -31,7 +31,7 @@ def inspect(shards_dir, verify, feature_parts, as_json, quiet):
     Verification reads every byte (about 1 s per GB); the rest reads a sample.
     """
     try:
-        ds = shards.open_shards(shards_dir)
+        ds = shards.open_shards(shards_dir, verify=False)  # verified below, every shard reported
     except InputError as exc:
         raise click.ClickException(str(exc)) from None
     problems = ds.verify() if verify else []
