@@ -24,7 +24,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import breadth_first_order, dijkstra
 
-from acapkit import rotations, topology
+from acapkit import cube, rotations, topology
 from acapkit.errors import InputError
 
 N_CHANNELS = 9
@@ -214,14 +214,12 @@ def reference_for(vertices, faces):
     vertices : (n, 3) float
     faces : (m, 3) int
     """
-    from acapkit.template import get_template
-
-    template = get_template()
+    template = _box_reference()
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     f = np.ascontiguousarray(faces, dtype=np.int64)
     if v.shape == template.vertices.shape and f.shape == template.faces.shape:
         if np.array_equal(f, template.faces) and np.array_equal(v, template.vertices):
-            return template.acap
+            return template
     key = hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()
     if key not in _REFERENCES:
         if len(_REFERENCES) >= 8:
@@ -590,13 +588,18 @@ def decode(features, reference=None, center=None, chunk=8):
 def as_reference(reference=None):
     """The :class:`ACAPReference` for a Template, an ACAPReference, ``(vertices, faces)``
     or ``None`` (the template box)."""
-    from acapkit.template import Template, get_template
-
     if reference is None:
-        return get_template().acap
+        return _box_reference()
     if isinstance(reference, ACAPReference):
         return reference
-    if isinstance(reference, Template):
+    if hasattr(reference, "acap"):  # a Template (acapkit.template builds on this module)
         return reference.acap
     vertices, faces = reference
     return reference_for(vertices, faces)
+
+
+@functools.cache
+def _box_reference():
+    """The template box's :class:`ACAPReference`, built once per process (``Template.acap``
+    of the template returns this same object)."""
+    return ACAPReference(*cube.box_mesh(), source="template")

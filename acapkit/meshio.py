@@ -5,10 +5,15 @@ as fast as trimesh's, which preprocessing feels: a shape is a dozen or more file
 ``v`` line in file order (extra columns such as colours ignored), every ``f`` line with
 its ``v/vt/vn`` references reduced to the vertex and negative (relative) indices
 resolved, polygons fanned into triangles; objects and groups are merged, everything else
-is skipped. Other formats (PLY, STL, OFF, GLB, ...) go through trimesh without any
-processing, so their vertex order is kept too. Writing OBJ is our own (exact, fast, with
-optional per-vertex colours). Every failure is a :class:`~acapkit.errors.MeshReadError`
-naming the file and the reason.
+is skipped. Other formats (PLY, OFF, GLB, ...) go through trimesh without any
+processing, so their vertex order is kept too. STL has no shared vertices (every triangle
+carries its own three corners: the template is 32,400 vertices there), so an STL is
+welded on load: bit-identical corners become one vertex, numbered in order of first use
+(:func:`weld`); :func:`match_vertex_order` then puts a welded mesh back in a reference's
+vertex order when its triangles are the reference's, in the same order. Writing OBJ is
+our own (exact, fast, with optional per-vertex colours); :func:`save_mesh` writes OBJ,
+PLY, GLB, STL or OFF by extension. Every failure is a
+:class:`~acapkit.errors.MeshReadError` naming the file and the reason.
 """
 
 import io
@@ -36,7 +41,8 @@ def load_mesh(path):
     -------
     vertices : (n, 3) float
     faces : (m, 3) int
-      Polygons are fanned into triangles; a file holding several objects is merged.
+      Polygons are fanned into triangles; a file holding several objects is merged; an
+      STL is welded (:func:`weld`).
 
     Raises
     ------
@@ -48,6 +54,8 @@ def load_mesh(path):
     if not os.path.isfile(path):
         raise MeshReadError(path, "no such file")
     vertices, faces = read_obj(path) if path.lower().endswith(".obj") else _load_trimesh(path)
+    if path.lower().endswith(".stl") and len(faces):
+        vertices, faces = weld(vertices, faces)
     if len(faces) == 0 or faces.ndim != 2:
         raise MeshReadError(path, "no triangles in file")
     if not np.isfinite(vertices).all():
@@ -183,3 +191,101 @@ def save_obj(path, vertices, faces, colors=None):
     np.savetxt(buffer, rows, fmt="v" + " %.9g" * rows.shape[1])
     np.savetxt(buffer, f, fmt="f %d %d %d")
     write_atomic(path, lambda fh: fh.write(buffer.getvalue()))
+
+
+def weld(vertices, faces):
+    """Merge bit-identical vertices, numbering the kept ones in order of first use.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+
+    Returns
+    -------
+    vertices : (k, 3) float   k <= n; vertices no face uses are dropped
+    faces : (m, 3) int        the same triangles, in the same order
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    corners = v[f.ravel()] + 0.0  # + 0.0 makes -0.0 and 0.0 the same corner
+    _, first, inverse = np.unique(corners, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")  # unique rows -> rank of first use
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return corners[first[order]], rank[inverse.ravel()].reshape(f.shape)
+
+
+def match_vertex_order(vertices, faces, reference_faces):
+    """A mesh's vertices in a reference's order, when its triangles are the reference's.
+
+    A welded STL of a template-topology mesh has the template's triangles in the
+    template's order but its vertices numbered by first use; triangle ``t`` corner ``c``
+    then says that vertex ``faces[t, c]`` is reference vertex ``reference_faces[t, c]``.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int
+    reference_faces : (m, 3) int   over n vertices
+
+    Returns
+    -------
+    vertices : (n, 3) float or None
+      Reordered so that ``reference_faces`` index them; None when the faces do not
+      correspond one to one (another topology, or triangles in another order).
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    ref = np.asarray(reference_faces, dtype=np.int64)
+    n = len(vertices)
+    if f.shape != ref.shape or len(f) == 0 or ref.max() >= n:
+        return None
+    to_reference = np.full(n, -1, dtype=np.int64)
+    to_reference[f.ravel()] = ref.ravel()
+    if (to_reference < 0).any() or not np.array_equal(to_reference[f], ref):
+        return None
+    if len(np.unique(to_reference)) != n:
+        return None
+    out = np.empty_like(np.asarray(vertices, dtype=np.float64))
+    out[to_reference] = vertices
+    return out
+
+
+#: extensions :func:`save_mesh` writes (OBJ ourselves, the rest through trimesh)
+MESH_FORMATS = ("obj", "ply", "glb", "stl", "off")
+
+
+def save_mesh(path, vertices, faces, colors=None):
+    """Write a mesh as OBJ, PLY, GLB, STL or OFF, chosen by the extension (atomically).
+
+    Parameters
+    ----------
+    path : str
+    vertices : (n, 3) float
+    faces : (m, 3) int       0-based
+    colors : (n, 3) or (3,) float in [0, 1], optional
+      Per-vertex colours (STL and OFF drop them).
+
+    Raises
+    ------
+    InputError
+      An extension outside :data:`MESH_FORMATS`.
+    """
+    fmt = os.path.splitext(os.fspath(path))[1].lstrip(".").lower()
+    if fmt not in MESH_FORMATS:
+        raise InputError(path, f"unknown mesh format {fmt or '(no extension)'!r}: use one of "
+                               f"{', '.join('.' + f for f in MESH_FORMATS)}")  # fmt: skip
+    v = np.asarray(vertices, dtype=np.float64)
+    if colors is not None:
+        colors = np.broadcast_to(np.asarray(colors, dtype=np.float64), v.shape)
+    if fmt == "obj":
+        save_obj(path, v, faces, colors)
+        return
+    import trimesh
+
+    rgba = None
+    if colors is not None:
+        rgba = np.hstack([np.round(colors * 255), np.full((len(v), 1), 255)]).astype(np.uint8)
+    mesh = trimesh.Trimesh(vertices=v, faces=np.asarray(faces), vertex_colors=rgba, process=False)
+    data = mesh.export(file_type=fmt)
+    write_atomic(path, lambda fh: fh.write(data), mode="wb" if isinstance(data, bytes) else "w")

@@ -137,7 +137,8 @@ def export_shape(ds, shape_id, out_dir, fmt="obj", source="decoded", image=True,
 
 
 def write_mesh(path, vertices, faces, colors):
-    """Write a mesh with per-vertex colours (atomically) as OBJ, PLY or GLB, by extension.
+    """Write a mesh with per-vertex colours (atomically) as OBJ, PLY or GLB, by extension
+    (:func:`acapkit.meshio.save_mesh`).
 
     Parameters
     ----------
@@ -145,13 +146,4 @@ def write_mesh(path, vertices, faces, colors):
     faces : (m, 3) int
     colors : (n, 3) float in [0, 1]
     """
-    fmt = os.path.splitext(path)[1].lstrip(".").lower()
-    if fmt == "obj":
-        meshio.save_obj(path, vertices, faces, colors)
-        return
-    import trimesh
-
-    rgba = np.hstack([np.round(np.asarray(colors) * 255), np.full((len(vertices), 1), 255)]).astype(np.uint8)
-    mesh = trimesh.Trimesh(vertices=np.asarray(vertices), faces=np.asarray(faces), vertex_colors=rgba, process=False)
-    data = mesh.export(file_type=fmt)
-    write_atomic(path, lambda fh: fh.write(data), mode="wb")
+    meshio.save_mesh(path, vertices, faces, colors)

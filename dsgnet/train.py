@@ -7,6 +7,8 @@ A run folder holds:
 - ``metrics.jsonl``   one JSON object per step: ``step``, ``loss``, every loss term, ``lr``,
   ``seconds``, ``shapes_per_s``; every ``eval_every`` steps also ``eval_*`` keys
 - ``loss.png``        the loss curve and the held-out reconstruction error
+- ``tensorboard/``    the same records as TensorBoard events, with a reconstruction picture
+  at each evaluation (:mod:`dsgnet.tensorboard`; only with the ``[tensorboard]`` extra)
 
 Batches are a pure function of the seed and the step (each epoch a seeded permutation),
 and so is each shape's sampling noise (seeded by seed, step and shape), so a run stopped
@@ -32,6 +34,7 @@ from acapkit.errors import InputError
 from acapkit.fileio import write_atomic
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
+from dsgnet import tensorboard
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -216,6 +219,7 @@ class Run:
     def train(self, progress=None):
         o = self.options
         metrics = open(os.path.join(self.out, METRICS), "a") if self.rank == 0 else None
+        board = tensorboard.open_board(self) if self.rank == 0 else None  # RUN/tensorboard/, if installed
         start = time.monotonic()
         try:
             while self.step < o.steps:
@@ -226,6 +230,8 @@ class Run:
                 if metrics:
                     metrics.write(json.dumps(record) + "\n")
                     metrics.flush()
+                if board:
+                    board.add(record)
                 if progress:
                     progress(record)
                 out_of_time = o.time_limit > 0 and _agree(time.monotonic() - start > o.time_limit, self.world)
@@ -237,6 +243,8 @@ class Run:
         finally:
             if metrics:
                 metrics.close()
+            if board:
+                board.close()
         if self.rank == 0:
             plot_metrics(os.path.join(self.out, METRICS), os.path.join(self.out, "loss.png"))
         return read_metrics(os.path.join(self.out, METRICS))

@@ -1,8 +1,5 @@
 """`acapkit preprocess` and `acapkit demo` (they compose the layers, so they live here)."""
 
-import os
-import shutil
-
 import click
 
 from acapkit.cli import main
@@ -10,7 +7,7 @@ from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
 from acapkit.shards import WriteError
 from pipelines import executors
-from pipelines.preprocess import CACHE_DIR, SHARD_MB, find_shapes, preprocess
+from pipelines.preprocess import SHARD_MB, find_shapes, preprocess
 from pipelines.stages import Params
 
 #: Exit status when an output cannot be written (sysexits' EX_IOERR); bad input exits 1.
@@ -20,9 +17,9 @@ WRITE_FAILED = 74
 @main.command(name="preprocess")
 @click.argument("input_dir", type=click.Path(file_okay=False))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Folder for the shards.")
-@click.option("--workers", type=int, default=None, help="Local processes [default: all cores].")
+@click.option("--workers", type=click.IntRange(min=1), default=None, help="Local processes [default: all cores].")
 @click.option("--resume/--no-resume", default=True, show_default=True,
-              help="Reuse finished work from OUT/.cache (resuming is the default; --no-resume ignores it).")
+              help="Reuse finished work from OUT/.cache (resuming is the default; --no-resume drops it).")
 @click.option("--executor", type=click.Choice(executors.EXECUTORS), default="local", show_default=True)
 @click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask), e.g. tcp://host:8786.")
 @click.option("--category", default=None, help="Label set (Chair, Table, StorageFurniture, Lamp, SynChair) "
@@ -51,15 +48,13 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     """
     if executor == "dask" and not scheduler:
         raise click.UsageError("--executor dask needs --scheduler ADDRESS")
-    if not resume:
-        _drop_cache(out_dir)
     try:
         total = len(find_shapes(input_dir))
         bar = Progress(total, quiet, label="shapes")
         summary = preprocess(
             input_dir, out_dir, Params(category=category), workers=workers, executor=executor,
             scheduler=scheduler, progress=lambda outcome: bar.advance(),
-            log=None if quiet else (lambda line: bar.echo(line, err=True)), shard_mb=shard_mb,
+            log=None if quiet else (lambda line: bar.echo(line, err=True)), shard_mb=shard_mb, resume=resume,
         )  # fmt: skip
         bar.done()
     except WriteError as exc:
@@ -71,17 +66,14 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     if not quiet:
         _print_summary(summary, out_dir)
     if summary["shapes_written"] == 0:
-        raise click.ClickException(f"{input_dir}: no shape was accepted (see {out_dir}/rejections.jsonl)")
+        removed = "; the previous run's shard set was removed" if summary.get("removed_previous_set") else ""
+        raise click.ClickException(f"{input_dir}: no shape was accepted (see {out_dir}/rejections.jsonl){removed}")
 
 
 class _WriteFailed(click.ClickException):
     """An output could not be written (a full disk): the input is fine, retry with room."""
 
     exit_code = WRITE_FAILED
-
-
-def _drop_cache(out_dir):
-    shutil.rmtree(os.path.join(out_dir, CACHE_DIR), ignore_errors=True)
 
 
 def _print_summary(s, out_dir):

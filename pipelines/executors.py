@@ -8,6 +8,10 @@ not yet started is cancelled and the exception propagates.
 """
 
 import os
+import signal
+import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 EXECUTORS = ("local", "dask")
@@ -28,7 +32,8 @@ def run_local(fn, items, on_result, on_error, workers=None):
         for item in items:
             on_result(_call(fn, item, on_error))
         return
-    with ProcessPoolExecutor(max_workers=min(workers, len(items))) as pool:
+    with ProcessPoolExecutor(max_workers=min(workers, len(items)), initializer=die_with_parent,
+                             initargs=(os.getpid(),)) as pool:  # fmt: skip
         futures = {pool.submit(fn, item): item for item in items}
         try:
             for future in as_completed(futures):
@@ -40,6 +45,31 @@ def run_local(fn, items, on_result, on_error, workers=None):
         except BaseException:
             pool.shutdown(cancel_futures=True)  # the running items finish; the queued ones never start
             raise
+
+
+def die_with_parent(parent_pid, poll=0.5):
+    """In a worker process: end it when ``parent_pid`` ends, even by ``kill -9``.
+
+    On Linux the kernel sends SIGKILL at once (``prctl(PR_SET_PDEATHSIG)``); everywhere a
+    daemon thread also checks every ``poll`` seconds that the parent is still the parent,
+    so no orphan goes on working on a folder that may be gone.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):  # no libc prctl: the thread below still watches
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(poll)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
 
 
 def run_dask(fn, items, on_result, on_error, scheduler):

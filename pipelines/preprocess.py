@@ -7,9 +7,11 @@ to ``rejections.jsonl`` with their reasons; ``summary.json`` holds the run's fig
 """
 
 import dataclasses
+import fnmatch
 import functools
 import json
 import os
+import shutil
 import time
 from collections import Counter
 
@@ -25,6 +27,12 @@ from pipelines.cache import content_key
 from pipelines.stages import STAGES, Params, load_record, process_shape
 
 CACHE_DIR = ".cache"
+#: The file that marks a folder as made by ``acapkit preprocess``: only a marked folder is
+#: written into, and only what the pipeline writes there is ever removed.
+MARKER = ".acapkit-preprocess"
+#: What a run writes into its output folder (names and patterns), besides the marker.
+OUTPUTS = ("manifest.json", "summary.json", "rejections.jsonl", CACHE_DIR, "shard-*.h5", ".staging-*",
+           ".shard-*.h5.tmp.*", "*.tmp.*", ".write-test.*")  # fmt: skip
 
 #: Default bound on a shard's part arrays: 512 MiB, about 2000 parts (float32).
 SHARD_MB = 512
@@ -67,8 +75,52 @@ def splits_for(shape_ids, given=None, seed=0):
     }
 
 
+def claim_output(out_dir):
+    """Make ``out_dir`` a preprocess output folder, or refuse one that holds anything else.
+
+    A missing or empty folder is created and marked (:data:`MARKER`); a marked one is
+    taken as is; an unmarked one is taken (and marked) only when it holds nothing but
+    what a run writes (:data:`OUTPUTS`) and its ``manifest.json``, if any, is a shard
+    manifest (the output of a run from before the marker).
+
+    Raises
+    ------
+    InputError
+      Named by the folder: not a folder, not writable, or holding files this pipeline
+      did not write (the first few are named); nothing in it is touched.
+    """
+    out_dir = os.fspath(out_dir)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        marker = os.path.join(out_dir, MARKER)
+        if not os.path.isfile(marker):
+            foreign = [n for n in sorted(os.listdir(out_dir)) if not any(fnmatch.fnmatch(n, p) for p in OUTPUTS)]
+            manifest = os.path.join(out_dir, shards.MANIFEST)
+            if not foreign and os.path.exists(manifest) and not _is_shard_manifest(manifest):
+                foreign = [shards.MANIFEST]
+            if foreign:
+                more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+                raise InputError(out_dir, f"holds files acapkit preprocess did not write ({', '.join(foreign[:3])}"
+                                          f"{more}): choose a new or empty folder for --out")  # fmt: skip
+        probe = os.path.join(out_dir, f".write-test.{os.getpid()}")
+        with open(probe, "w") as fh:
+            fh.write("ok")
+        os.remove(probe)
+        if not os.path.isfile(marker):
+            shards.write_output(marker, lambda fh: json.dump({"written_by": "acapkit preprocess"}, fh))
+    except OSError as exc:
+        raise InputError(out_dir, f"cannot write the output folder ({exc.strerror})") from None
+
+
+def _is_shard_manifest(path):
+    try:
+        return read_json(path).get("format") == shards.FORMAT
+    except (InputError, AttributeError):
+        return False
+
+
 def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", scheduler=None,
-               progress=None, log=None, shard_mb=SHARD_MB):  # fmt: skip
+               progress=None, log=None, shard_mb=SHARD_MB, resume=True):  # fmt: skip
     """Preprocess every shape folder under ``input_dir`` into shards in ``out_dir``.
 
     Parameters
@@ -82,33 +134,39 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
     shard_mb : float or None        a shard ends before a shape that would take its part
                                     arrays past this many MiB (and at 256 shapes); None:
                                     256 shapes, whatever their size
+    resume : bool                   False drops the stage cache first (once the input was
+                                    found and ``out_dir`` claimed, :func:`claim_output`)
 
     Returns
     -------
     dict   the run summary (also written to ``out_dir/summary.json``)
 
+    When no shape is accepted, the shard set of an earlier run in ``out_dir`` (its
+    manifest and shards) is removed, so nothing reads it as this input's result; the
+    summary's ``removed_previous_set`` says so.
+
     Raises
     ------
+    InputError
+      No input shapes, ``workers`` below 1, or an ``out_dir`` holding files this
+      pipeline did not write (:func:`claim_output`).
     acapkit.shards.WriteError
       A result, a shard or the manifest could not be written (a full disk): the run
       stops; the cached results of finished shapes and the shard set already in
       ``out_dir`` are kept as they were, and a later run resumes from them.
     """
     params = Params() if params is None else params
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise InputError("--workers", f"must be at least 1, got {workers!r}")
     start = time.perf_counter()
     folders = find_shapes(input_dir)
     synchair = synchair_index(input_dir)
     if synchair and params.category is None:  # its root is "chair", which would guess Chair
         params = dataclasses.replace(params, category="SynChair")
-    try:
-        os.makedirs(out_dir, exist_ok=True)
-        probe = os.path.join(out_dir, f".write-test.{os.getpid()}")
-        with open(probe, "w") as fh:
-            fh.write("ok")
-        os.remove(probe)
-    except OSError as exc:
-        raise InputError(out_dir, f"cannot write the output folder ({exc.strerror})") from None
+    claim_output(out_dir)
     cache_root = os.path.join(out_dir, CACHE_DIR)
+    if not resume:
+        shutil.rmtree(cache_root, ignore_errors=True)
     work = functools.partial(process_shape, params=params, cache_root=cache_root)
     outcomes = []
 
@@ -158,10 +216,17 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
             writer.add(_record(cache_root, outcome, synchair.get(outcome["shape_id"], {})))
         given = {sid: entry.get("split") for sid, entry in synchair.items()}
         manifest = writer.close(splits_for([o["shape_id"] for o in accepted], given))
+    removed = []
+    if not accepted:  # an earlier run's set must not stand for this input
+        try:
+            removed = shards.remove_set(out_dir)
+        except OSError as exc:
+            raise shards.WriteError(out_dir, f"cannot remove the previous shard set ({exc.strerror})") from None
     write_seconds = time.perf_counter() - write_start
 
     summary = _summary(outcomes, rejections, time.perf_counter() - start, write_seconds)
     summary["shards"] = 0 if manifest is None else len(manifest.get("shards", []))
+    summary["removed_previous_set"] = bool(removed)
     shards.write_output(
         os.path.join(out_dir, "summary.json"), lambda fh: json.dump(summary, fh, indent=1, sort_keys=True)
     )

@@ -36,12 +36,15 @@ class Params:
     max_children : int          parents with more children are filtered out
     registration : dict         :class:`acapkit.registration.Options` fields to override
     relation_samples : int      surface samples per part for relation detection
+    repair : bool               clean and remesh each leaf before registering it
+                                (:func:`acapkit.repair.repair`, the ``[remesh]`` extra)
     """
 
     category: str = None
     max_children: int = MAX_CHILDREN
     registration: dict = field(default_factory=dict)
     relation_samples: int = 2048
+    repair: bool = False
 
     def to_json(self):
         return {"pipeline_version": PIPELINE_VERSION, **asdict(self)}
@@ -169,10 +172,15 @@ def register_leaf(mesh, params, cache, source="part"):
         np.ascontiguousarray(faces, dtype=np.int64).tobytes(),
         repr(options),
         PIPELINE_VERSION,
+        *(["repair"] if params.repair else []),  # keys without --repair stay as they were
     )
     hit = cache.get(key)
     if hit is not None:
         return hit[0]["vertices"], hit[1]
+    if params.repair:
+        from acapkit.repair import repair
+
+        vertices, faces = repair(vertices, faces, source=source)
     result = registration.register(vertices, faces, options, source=source)
     # timings stay out of the stored report: shards must not depend on the machine's load
     kept = {k: v for k, v in result.report.items() if k not in ("seconds", "report_seconds")}

@@ -187,7 +187,7 @@ def _disk_full_for(monkeypatch, wanted):
 @pytest.fixture
 def fast_cli(monkeypatch):
     """`acapkit preprocess` with the parameters of the ``run`` fixture (its cache applies)."""
-    monkeypatch.setattr(preprocess_cli, "Params", lambda category=None: dataclasses.replace(FAST, category=category))
+    monkeypatch.setattr(preprocess_cli, "Params", lambda **fields: dataclasses.replace(FAST, **fields))
 
 
 def test_a_full_disk_while_caching_stops_the_run_keeps_everything_and_resumes(dataset, run, tmp_path, monkeypatch,

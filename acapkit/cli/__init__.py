@@ -2,14 +2,43 @@
 
 Commands are thin: parse, call one library function, print. Each topic adds its
 commands to :data:`main` in its own module, imported below.
+
+Commands that compose several layers (``preprocess`` and ``demo`` run the staged
+pipeline) live in the layer above, :mod:`pipelines`, and join this group through the
+``acapkit.commands`` entry-point group of the installed metadata: acapkit never imports
+them by name, so the layers still point down (DESIGN.md) while ``acapkit preprocess``
+and ``python -m acapkit preprocess`` work as one command line.
 """
+
+import functools
+from importlib import metadata
 
 import click
 
 from acapkit import __version__
 
+#: Entry-point group through which other installed packages add commands.
+PLUGIN_GROUP = "acapkit.commands"
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+
+class _Group(click.Group):
+    """acapkit's own commands, then those registered under :data:`PLUGIN_GROUP`."""
+
+    @functools.cached_property
+    def _plugins(self):
+        return {ep.name: ep for ep in metadata.entry_points(group=PLUGIN_GROUP)}
+
+    def list_commands(self, ctx):
+        return sorted(set(super().list_commands(ctx)) | set(self._plugins))
+
+    def get_command(self, ctx, name):
+        command = super().get_command(ctx, name)
+        if command is None and name in self._plugins:
+            command = self._plugins[name].load()
+        return command
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="acapkit")
 def main():
     """acapkit: part meshes -> oriented boxes -> ACAP features -> DSG-Net shards.
@@ -20,8 +49,5 @@ def main():
     """
 
 
-# Register commands: each module attaches its commands to `main`. `preprocess` composes
-# every stage, so it lives in `pipelines`, the layer above acapkit: the command line is
-# where the layers meet.
-import pipelines.cli  # noqa: E402,F401
-from acapkit.cli import geometry, register, shards, synchair, tree  # noqa: E402,F401
+# Register commands: each module attaches its commands to `main`.
+from acapkit.cli import geometry, register, shards, synchair, tree, view  # noqa: E402,F401

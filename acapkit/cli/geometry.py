@@ -103,7 +103,9 @@ def encode(deformed, reference, output, consistency, quiet):
         if len(vertices) != len(ref_vertices):
             raise InputError(deformed, f"has {len(vertices)} vertices, the reference has {len(ref_vertices)}")
         if faces.shape != ref_faces.shape or not np.array_equal(faces, ref_faces):
-            raise InputError(deformed, "faces differ from the reference's (encode needs one topology)")
+            vertices = meshio.match_vertex_order(vertices, faces, ref_faces)  # a welded STL: vertices renumbered
+            if vertices is None:
+                raise InputError(deformed, "faces differ from the reference's (encode needs one topology)")
         _check_deformed(deformed, vertices)
         try:
             with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, in one line
@@ -124,7 +126,8 @@ def encode(deformed, reference, output, consistency, quiet):
 @click.argument("features", type=click.Path(dir_okay=False))
 @click.option("--reference", type=click.Path(dir_okay=False), default=None,
               help="Reference mesh the features are relative to (default: the template box).")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="OBJ to write.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="Mesh to write, format by extension: .obj, .ply, .glb, .stl or .off.")
 @click.option("--center", nargs=3, type=float, default=None,
               help="Put the decoded vertex mean here (default: the reference's).")
 @quiet_option
@@ -154,7 +157,9 @@ def decode(features, reference, output, center, quiet):
     paths = [output] if vertices.ndim == 2 else [f"{stem}_{k:03d}{ext or '.obj'}" for k in range(len(meshes))]
     for path, mesh in zip(paths, meshes):
         try:
-            meshio.save_obj(path, mesh, ref_faces)
+            meshio.save_mesh(path, mesh, ref_faces)  # OBJ, PLY, GLB, STL or OFF by extension
+        except InputError as exc:
+            raise fail(exc) from None
         except OSError as exc:
             raise fail(f"{path}: cannot write ({exc.strerror})") from None
     if len(paths) == 1:

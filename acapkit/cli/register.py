@@ -6,7 +6,7 @@ import click
 
 from acapkit import meshio, registration
 from acapkit.cli import main
-from acapkit.errors import InputError
+from acapkit.errors import AcapkitError
 from acapkit.fileio import write_atomic
 from acapkit.template import get_template
 
@@ -18,8 +18,10 @@ from acapkit.template import get_template
 @click.option("--report", "report_path", type=click.Path(dir_okay=False), default=None,
               help="JSON file for the quality report and the OBB.")
 @click.option("--seed", default=0, show_default=True, help="Surface-sampling seed (results are deterministic).")
+@click.option("--repair", is_flag=True, help="Clean and isotropically remesh the part first "
+              "(pymeshlab, GPL: pip install 'acapkit[remesh]'); about a second.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
-def register(meshes, output, report_path, seed, quiet):
+def register(meshes, output, report_path, seed, repair, quiet):
     """Register the template box onto a part: the union of MESHES (one PartNet leaf).
 
     The template is placed into the part's oriented box and deformed onto its surface
@@ -34,8 +36,12 @@ def register(meshes, output, report_path, seed, quiet):
     source = ", ".join(meshes)
     try:
         vertices, faces = meshio.load_union(meshes)
+        if repair:
+            from acapkit.repair import repair as repair_mesh
+
+            vertices, faces = repair_mesh(vertices, faces, source=source)
         result = registration.register(vertices, faces, registration.Options(seed=seed), source=source)
-    except InputError as exc:
+    except AcapkitError as exc:
         raise click.ClickException(str(exc)) from None
     template_faces = get_template().faces
     try:

@@ -2,12 +2,12 @@
 
 import json
 import sys
-import time
 
 import click
 
 from acapkit import shards
 from acapkit.cli import main
+from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
 
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors and problems.")
@@ -156,12 +156,12 @@ def import_dsgnet_command(input_dir, out_dir, category, split, shapes_per_shard,
     from acapkit.dsgnet_import import find_shapes, import_dsgnet
 
     try:
-        progress = _Progress(len(find_shapes(input_dir)), quiet)
+        progress = Progress(len(find_shapes(input_dir)), quiet, label="shapes")
     except InputError as exc:
         raise click.ClickException(str(exc)) from None
     try:
         manifest, skipped = import_dsgnet(input_dir, out_dir, category, split, shapes_per_shard, feature_dtype,
-                                          progress.update)  # fmt: skip
+                                          lambda shape_id, error: progress.advance())  # fmt: skip
     except InputError as exc:
         raise click.ClickException(str(exc)) from None
     finally:
@@ -175,22 +175,3 @@ def import_dsgnet_command(input_dir, out_dir, category, split, shapes_per_shard,
     if skipped:
         sys.exit(1)
 
-
-class _Progress:
-    """Count, rate and ETA on stderr (a terminal only)."""
-
-    def __init__(self, total, quiet):
-        self.total, self.count, self.start = total, 0, time.monotonic()
-        self.live = not quiet and sys.stderr.isatty()
-
-    def update(self, shape_id, error):
-        self.count += 1
-        if self.live:
-            rate = self.count / max(time.monotonic() - self.start, 1e-9)
-            eta = (self.total - self.count) / rate
-            click.echo(f"\r\033[K{self.count}/{self.total}  {rate:.1f}/s  ETA {eta:.0f} s  {shape_id}", nl=False,
-                       err=True)  # fmt: skip
-
-    def done(self):
-        if self.live:
-            click.echo("\r\033[K", nl=False, err=True)

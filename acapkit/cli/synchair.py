@@ -1,13 +1,13 @@
 """``acapkit synchair``: generate the SynChair benchmark."""
 
 import os
-import sys
 import time
 
 import click
 
 from acapkit import synchair
 from acapkit.cli import main
+from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
 
 
@@ -61,8 +61,9 @@ def synchair_command(out_dir, structures, variations, limit, seed, remesh, previ
     try:
         ids = None if structures is None else synchair.parse_structures(structures)
         total = len(synchair.plan_shapes(ids, variations, limit))
-        progress = _Progress(total, quiet)
-        summary = synchair.generate(out_dir, ids, variations, limit, seed, remesh, workers, progress.update)
+        progress = Progress(total, quiet, label="shapes")
+        summary = synchair.generate(out_dir, ids, variations, limit, seed, remesh, workers,
+                                    lambda done, total: progress.advance(done - progress.count))  # fmt: skip
         progress.done()
         grid = None
         if preview:
@@ -99,29 +100,3 @@ def _print_summary(out_dir, summary, preview, grid):
     for name, value in rows:
         click.echo(f"  {name:<15} {value}")
 
-
-class _Progress:
-    """Shapes written, rate and ETA on stderr: a live line on a terminal, otherwise a
-    line at every tenth of the run."""
-
-    def __init__(self, total, quiet):
-        self.total, self.start, self.quiet = total, time.monotonic(), quiet
-        self.live = sys.stderr.isatty()
-        self.next_tenth = 1
-
-    def update(self, done, total):
-        if self.quiet:
-            return
-        elapsed = time.monotonic() - self.start
-        rate = done / elapsed if elapsed > 0 else 0.0
-        eta = (total - done) / rate if rate > 0 else 0.0
-        line = f"{done}/{total} shapes  {rate:.0f}/s  ETA {eta:.0f} s"
-        if self.live:
-            click.echo(f"\r\033[K{line}", nl=False, err=True)
-        elif done * 10 >= self.next_tenth * total:
-            click.echo(line, err=True)
-            self.next_tenth = done * 10 // total + 1
-
-    def done(self):
-        if self.live and not self.quiet:
-            click.echo("\r\033[K", nl=False, err=True)

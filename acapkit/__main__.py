@@ -1,0 +1,5 @@
+"""``python -m acapkit``: the ``acapkit`` command line."""
+
+from acapkit.cli import main
+
+main()
