@@ -47,6 +47,9 @@ def read_json(path, source=None):
             return json.load(fh)
     except OSError as exc:
         raise InputError(source, f"cannot read file ({exc.strerror})") from None
+    except RecursionError:
+        raise InputError(source, "malformed JSON (nested too deeply for the JSON reader, over about 1000 "
+                                 "levels)") from None  # fmt: skip
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         where = f"line {exc.lineno}, column {exc.colno}: {exc.msg}" if hasattr(exc, "lineno") else str(exc)
         raise InputError(source, f"malformed JSON ({where})") from None

@@ -17,7 +17,7 @@ import os
 from acapkit.errors import InputError, MeshReadError
 from acapkit.fileio import read_json
 from acapkit.meshio import load_union
-from acapkit.parttree import PartNode, PartTree, compute_boxes, read_structurenet, resolve_semantics
+from acapkit.parttree import PartNode, PartTree, check_depth, compute_boxes, read_structurenet, resolve_semantics
 
 #: Hierarchy files, in the order they are looked for.
 RESULT_FILES = ("result_after_merging.json", "result.json")
@@ -32,12 +32,14 @@ def find_result_file(folder):
     return None
 
 
-def read_partnet(folder, semantics=None):
+def read_partnet(folder, semantics=None, result_file=None):
     """Read a PartNet shape folder, with every leaf's meshes and every node's box.
 
     Parameters
     ----------
     folder : str or os.PathLike
+    result_file : str, optional
+      The hierarchy file to read (default: the first of :data:`RESULT_FILES` there).
     semantics : Semantics or str or None
       The category's label set, a category name, or None to guess it from the root's
       name (:func:`acapkit.parttree.resolve_semantics`).
@@ -54,14 +56,14 @@ def read_partnet(folder, semantics=None):
     ------
     InputError
       No folder or hierarchy file, malformed JSON, a node without a name or with
-      malformed fields.
+      malformed fields, a tree deeper than :data:`acapkit.parttree.MAX_DEPTH` levels.
     MeshReadError
       A leaf's OBJ file is missing or unreadable (the message names the leaf and file).
     """
     folder = os.fspath(folder)
     if not os.path.isdir(folder):
         raise InputError(folder, "no such folder")
-    path = find_result_file(folder)
+    path = find_result_file(folder) if result_file is None else os.fspath(result_file)
     if path is None:
         raise InputError(folder, f"no {' or '.join(RESULT_FILES)} in the folder")
     try:
@@ -70,6 +72,7 @@ def read_partnet(folder, semantics=None):
         raise InputError(folder, f"{os.path.basename(path)}: {exc.reason}") from None
     if not isinstance(data, list) or len(data) != 1 or not isinstance(data[0], dict):
         raise InputError(folder, f"{os.path.basename(path)}: expected a list holding one root object")
+    check_depth(data[0], folder)
     root = _read_node(data[0], folder, "")
     tree = PartTree(root, folder, resolve_semantics(semantics, root.label))
     return compute_boxes(tree)
@@ -115,7 +118,9 @@ def read_shape(path, semantics=None):
 
     Parameters
     ----------
-    path : str or os.PathLike     a folder is read as PartNet, a file as StructureNet JSON
+    path : str or os.PathLike     a folder is read as PartNet, a file as StructureNet JSON,
+                                  except PartNet's own ``result_after_merging.json`` or
+                                  ``result.json``, which is read with its folder
     semantics : Semantics or str or None   see :func:`acapkit.parttree.resolve_semantics`
 
     Returns
@@ -127,4 +132,6 @@ def read_shape(path, semantics=None):
         return read_partnet(path, semantics)
     if not os.path.exists(path):
         raise InputError(path, "no such file or folder")
+    if os.path.basename(path) in RESULT_FILES and os.path.isdir(os.path.join(os.path.dirname(path) or ".", "objs")):
+        return read_partnet(os.path.dirname(path) or ".", semantics, result_file=path)
     return read_structurenet(path, semantics)

@@ -33,6 +33,10 @@ EDGE_TYPES = {"ADJ": 0, "ROT_SYM": 7, "TRANS_SYM": 3, "REF_SYM": 6}
 #: The most children a parent may have (the paper's limit).
 MAX_CHILDREN = 10
 
+#: The deepest tree (levels, the root is level 1) that is read; PartNet's are under 10.
+#: Deeper trees are refused with one line, before anything recursive runs on them.
+MAX_DEPTH = 100
+
 #: The checks :func:`validate_tree` runs, in the order it reports them.
 CHECKS = ("cycle", "duplicate_id", "unlabeled", "unknown_label", "too_many_children", "empty_leaf")
 
@@ -196,10 +200,38 @@ def tree_from_structurenet(data, source="tree", semantics=None):
       finite numbers, or an edge with unknown type, bad indices or bad parameters; the
       message names the node by its label path.
     """
+    if isinstance(data, list) and len(data) == 1 and isinstance(data[0], dict) and "name" in data[0]:
+        raise InputError(source, "is a PartNet hierarchy file: pass its shape folder (with objs/) instead")
     if not isinstance(data, dict):
         raise InputError(source, f"the root must be a JSON object, got {type(data).__name__}")
+    check_depth(data, source)
     root = _node_from_json(data, source, "")
     return PartTree(root, source, resolve_semantics(semantics, root.label))
+
+
+def tree_depth(data, children="children"):
+    """Levels of a JSON tree (the root alone is 1), counted without recursion.
+
+    Parameters
+    ----------
+    data : dict           a node; its ``children`` (a list of nodes) are followed
+    children : str        the key holding a node's children
+    """
+    deepest, stack = 0, [(data, 1)]
+    while stack:
+        node, level = stack.pop()
+        deepest = max(deepest, level)
+        below = node.get(children) if isinstance(node, dict) else None
+        if isinstance(below, list):
+            stack.extend((child, level + 1) for child in below)
+    return deepest
+
+
+def check_depth(data, source, children="children"):
+    """Raise :class:`InputError` for a JSON tree deeper than :data:`MAX_DEPTH` levels."""
+    depth = tree_depth(data, children)
+    if depth > MAX_DEPTH:
+        raise InputError(source, f"the tree is {depth} levels deep; acapkit reads trees of at most {MAX_DEPTH}")
 
 
 def tree_to_structurenet(tree):

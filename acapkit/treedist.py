@@ -27,11 +27,16 @@ from scipy.optimize import linear_sum_assignment
 
 from acapkit.errors import InputError
 from acapkit.fileio import read_json
+from acapkit.parttree import check_depth
 
 
 def tree_size(node):
     """Number of nodes in the subtree of a JSON node (itself included)."""
-    return 1 + sum(tree_size(child) for child in node.get("children", ()))
+    count, stack = 0, [node]
+    while stack:
+        count += 1
+        stack.extend(stack.pop().get("children", ()))
+    return count
 
 
 def tree_distance(a, b):
@@ -81,8 +86,10 @@ def check_tree(data, source="tree"):
     ------
     InputError
       A node that is not an object, has no string ``label``, or whose ``children`` is
-      not a list; the message names the node by its label path.
+      not a list (the message names the node by its label path), or a tree deeper than
+      :data:`acapkit.parttree.MAX_DEPTH` levels.
     """
+    check_depth(data, source)
     stack = [(data, "")]
     while stack:
         node, parent = stack.pop()
