@@ -58,9 +58,12 @@ def info(device, quiet):
 
 @main.command()
 @click.argument("shards", type=click.Path())
-@click.option("--out", "-o", required=True, type=click.Path(), help="Run folder: checkpoint, metrics.jsonl, loss.png.")
-@click.option("--steps", default=1000, show_default=True, help="Total optimiser steps (a resumed run stops here too).")
-@click.option("--batch-size", default=16, show_default=True, help="Shapes per step (over all processes).")
+@click.option("--out", "-o", required=True, type=click.Path(file_okay=False),
+              help="Run folder: checkpoint, metrics.jsonl, loss.png.")
+@click.option("--steps", default=1000, show_default=True, type=click.IntRange(min=1),
+              help="Total optimiser steps (a resumed run stops here too).")
+@click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1),
+              help="Shapes per step (over all processes).")
 @click.option("--lr", default=1e-3, show_default=True, help="Adam learning rate; x0.9 every 100 steps.")
 @click.option("--seed", default=0, show_default=True, help="Seeds the weights, the batches and the noise.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:1 ...")
@@ -69,7 +72,8 @@ def info(device, quiet):
 @click.option("--no-edges", is_flag=True, help="Ablation: no relations (no message passing, no edge terms).")
 @click.option("--vertex-parts", default=16, show_default=True,
               help="Leaves per batch whose decoded vertices enter the vertex loss.")
-@click.option("--checkpoint-every", default=100, show_default=True, help="Steps between checkpoints.")
+@click.option("--checkpoint-every", default=100, show_default=True, type=click.IntRange(min=1),
+              help="Steps between checkpoints.")
 @click.option("--eval-every", default=50, show_default=True,
               help="Steps between held-out reconstruction checks (0: never).")
 @click.option("--time-limit", default=0.0, help="Stop (with a checkpoint) after this many minutes; 0: no limit.")
@@ -101,9 +105,14 @@ def train(shards, out, steps, batch_size, lr, seed, device, resume, no_cycle, no
                       time_limit=60.0 * time_limit)
     config = Config(cycle=not no_cycle, edges=not no_edges)
     init_distributed(device)
+    made = not os.path.exists(out)
     try:
         run = Run(shards, out, options, config, resume=resume, log=(lambda _m: None) if quiet else click.echo)
     except InputError as exc:
+        if made:  # the folder this call created holds nothing trained: not left half-made
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
         raise click.ClickException(str(exc)) from None
     rank0 = run.rank == 0
     show = not quiet and rank0

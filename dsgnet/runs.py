@@ -20,6 +20,7 @@ from acapkit.fileio import read_json
 from acapkit.semantics import load_semantics
 from acapkit.shards import open_shards
 from acapkit.template import get_template
+from dsgnet import checkpoint
 from dsgnet.data import Vocabulary, collate, shape_item
 from dsgnet.model import Config, DSGNet
 from dsgnet.train import CHECKPOINT
@@ -156,15 +157,7 @@ def load_run(path, shards=None, device="cpu"):
 
 
 def _read_checkpoint(ckpt, device):
-    try:
-        state = torch.load(ckpt, map_location=device, weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - torch raises many kinds for a damaged file
-        first = str(exc).strip().split(". ")[0].splitlines()[0] if str(exc).strip() else ""
-        raise InputError(ckpt, f"unreadable checkpoint ({type(exc).__name__}: {first[:120]})") from None
-    missing = [k for k in ("model", "config", "labels") if not isinstance(state, dict) or k not in state]
-    if missing:
-        raise InputError(ckpt, f"not a dsgnet checkpoint (no {', '.join(missing)})")
-    return state
+    return checkpoint.load(ckpt, device)  # verified: a damaged or cut file is an InputError naming it
 
 
 def seeded_normal(n, latent, seed):

@@ -32,9 +32,9 @@ import torch
 
 from acapkit.errors import InputError
 from acapkit.fileio import write_atomic
+from dsgnet import checkpoint, tensorboard
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
-from dsgnet import tensorboard
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -132,7 +132,7 @@ class Run:
         write_atomic(os.path.join(self.out, "config.json"), lambda fh: fh.write(text))
 
     def _load(self, path):
-        state = torch.load(path, map_location=self.device, weights_only=False)
+        state = checkpoint.load(path, self.device, keys=checkpoint.RESUME_KEYS)  # InputError if damaged or cut
         if state["labels"] != self.data.vocab.labels:
             raise InputError(path, "was trained on another label set than these shards'")
         self.config = Config.from_json(state["config"])
@@ -159,7 +159,7 @@ class Run:
                  "scheduler": self.scheduler.state_dict(), "step": self.step,
                  "config": self.config.to_json(), "labels": self.data.vocab.labels,
                  "template_sha256": self.data.shards.template_sha256}  # fmt: skip
-        write_atomic(os.path.join(self.out, CHECKPOINT), lambda fh: torch.save(state, fh), mode="wb")
+        checkpoint.save(os.path.join(self.out, CHECKPOINT), state)  # atomic, with its sha256
 
     # -- steps ------------------------------------------------------------------------
 
