@@ -105,14 +105,9 @@ def train(shards, out, steps, batch_size, lr, seed, device, resume, no_cycle, no
                       time_limit=60.0 * time_limit)
     config = Config(cycle=not no_cycle, edges=not no_edges)
     init_distributed(device)
-    made = not os.path.exists(out)
     try:
         run = Run(shards, out, options, config, resume=resume, log=(lambda _m: None) if quiet else click.echo)
     except InputError as exc:
-        if made:  # the folder this call created holds nothing trained: not left half-made
-            import shutil
-
-            shutil.rmtree(out, ignore_errors=True)
         raise click.ClickException(str(exc)) from None
     rank0 = run.rank == 0
     show = not quiet and rank0

@@ -79,7 +79,7 @@ def test_train_refuses_an_out_that_is_a_file(tmp_path):
     assert result.exit_code == 2 and "is a file" in result.output and out.read_text() == "not a folder"
 
 
-def test_train_that_fails_before_step_one_leaves_no_folder(tmp_path):
+def test_train_that_fails_before_step_one_makes_no_folder(tmp_path):
     out = tmp_path / "run"
     line = error_line(invoke(main, "train", tmp_path / "nothing", "--out", out, "--steps", "1"))
     assert "nothing: no such folder" in line and not out.exists()
