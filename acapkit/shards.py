@@ -481,13 +481,8 @@ def _prepare_folder(out_dir):
     if not os.access(out_dir, os.W_OK | os.X_OK):
         raise InputError(out_dir, "the shard folder is not writable")
     path = os.path.join(out_dir, MANIFEST)
-    if os.path.lexists(path):
-        try:
-            ours = read_json(path).get("format") == FORMAT
-        except (InputError, AttributeError):
-            ours = False
-        if not ours:
-            raise InputError(path, "is not an acapkit shard manifest: not replacing it (choose another folder)")
+    if os.path.lexists(path) and not is_manifest(path):
+        raise InputError(path, "is not an acapkit shard manifest: not replacing it (choose another folder)")
 
 
 def _previous_files(out_dir):
@@ -582,6 +577,30 @@ def write_shard(path, records, header, totals=None):
         put("semantic_id", small["semantic_id"], np.int32)
         put("label", np.array(small["label"], dtype=object), text)
     return P, N
+
+
+def mismatch(path, entry):
+    """Why a shard file is not the one its manifest entry describes, or None.
+
+    A size other than ``entry["bytes"]`` is reported without reading the file;
+    otherwise its sha256 is compared with ``entry["sha256"]``.
+
+    Returns
+    -------
+    None, ``"sha256 mismatch (N bytes, manifest says M)"`` or ``"sha256 mismatch"``
+    """
+    size = os.path.getsize(path)
+    if size != entry["bytes"]:
+        return f"sha256 mismatch ({size} bytes, manifest says {entry['bytes']})"
+    return None if sha256_file(path) == entry["sha256"] else "sha256 mismatch"
+
+
+def is_manifest(path):
+    """True when ``path`` is a readable shard set manifest (of any version)."""
+    try:
+        return read_json(path).get("format") == FORMAT
+    except (InputError, AttributeError):
+        return False
 
 
 def sha256_file(path, block=1 << 20):
@@ -840,18 +859,12 @@ class ShardSet:
 
     def _check_bytes(self, k, path):
         """Raise InputError naming the shard unless its size and sha256 are the manifest's."""
-        entry = self.manifest["shards"][k]
         try:
-            size = os.path.getsize(path)
-            digest = None if size != entry["bytes"] else sha256_file(path)
+            why = mismatch(path, self.manifest["shards"][k])
         except OSError as exc:
             raise InputError(path, f"cannot read ({exc.strerror or exc})") from None
-        if size != entry["bytes"]:
-            raise InputError(path, f"damaged: {size} bytes, {MANIFEST} says {entry['bytes']} (truncated or "
-                                   "replaced); restore it or preprocess again")  # fmt: skip
-        if digest != entry["sha256"]:
-            raise InputError(path, f"damaged: its sha256 differs from {MANIFEST}'s (changed bytes); restore it "
-                                   "or preprocess again")  # fmt: skip
+        if why:
+            raise InputError(path, f"damaged: {why}, not the file {MANIFEST} lists; restore it or preprocess again")
         self._verified.add(k)
 
     def get(self, shape_id, features=True, vertices=True, feature_dtype="float32"):
@@ -915,14 +928,12 @@ class ShardSet:
                 problems.append((shard["file"], "missing"))
                 continue
             try:
-                digest = sha256_file(path)
+                why = mismatch(path, shard)
             except OSError as exc:
                 problems.append((shard["file"], f"unreadable ({exc.strerror})"))
                 continue
-            if digest != shard["sha256"]:
-                size = os.path.getsize(path)
-                why = f"sha256 mismatch ({size} bytes, manifest says {shard['bytes']})"
-                problems.append((shard["file"], why if size != shard["bytes"] else "sha256 mismatch"))
+            if why:
+                problems.append((shard["file"], why))
         return problems
 
     def close(self):

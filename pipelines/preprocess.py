@@ -31,8 +31,8 @@ CACHE_DIR = ".cache"
 #: written into, and only what the pipeline writes there is ever removed.
 MARKER = ".acapkit-preprocess"
 #: What a run writes into its output folder (names and patterns), besides the marker.
-OUTPUTS = ("manifest.json", "summary.json", "rejections.jsonl", CACHE_DIR, "shard-*.h5", ".staging-*",
-           ".shard-*.h5.tmp.*", "*.tmp.*", ".write-test.*")  # fmt: skip
+OUTPUTS = ("manifest.json", "summary.json", "rejections.jsonl", CACHE_DIR, "shard-*.h5", ".staging-*", "*.tmp.*",
+           ".write-test.*")  # fmt: skip
 
 #: Default bound on a shard's part arrays: 512 MiB, about 2000 parts (float32).
 SHARD_MB = 512
@@ -96,7 +96,7 @@ def claim_output(out_dir):
         if not os.path.isfile(marker):
             foreign = [n for n in sorted(os.listdir(out_dir)) if not any(fnmatch.fnmatch(n, p) for p in OUTPUTS)]
             manifest = os.path.join(out_dir, shards.MANIFEST)
-            if not foreign and os.path.exists(manifest) and not _is_shard_manifest(manifest):
+            if not foreign and os.path.exists(manifest) and not shards.is_manifest(manifest):
                 foreign = [shards.MANIFEST]
             if foreign:
                 more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
@@ -110,13 +110,6 @@ def claim_output(out_dir):
             shards.write_output(marker, lambda fh: json.dump({"written_by": "acapkit preprocess"}, fh))
     except OSError as exc:
         raise InputError(out_dir, f"cannot write the output folder ({exc.strerror})") from None
-
-
-def _is_shard_manifest(path):
-    try:
-        return read_json(path).get("format") == shards.FORMAT
-    except (InputError, AttributeError):
-        return False
 
 
 def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", scheduler=None,

@@ -42,7 +42,7 @@ def test_a_changed_byte_is_found_when_the_shard_is_read(clean, damaged):
     unchecked = shards.open_shards(out, verify=False).get(sid).features
     assert not np.array_equal(unchecked, shards.open_shards(clean).get(sid).features)  # read silently before
     ds = shards.open_shards(out)
-    with pytest.raises(InputError, match="damaged: its sha256 differs from manifest.json's") as info:
+    with pytest.raises(InputError, match="damaged: sha256 mismatch, not the file manifest.json lists") as info:
         ds.get(sid)
     assert info.value.source == str(path)
     other = json.loads((out / "manifest.json").read_text())["shards"][1]["shape_ids"][0]
@@ -55,7 +55,7 @@ def test_a_truncated_shard_is_named(clean, tmp_path):
     entry = json.loads((out / "manifest.json").read_text())["shards"][2]
     path = out / entry["file"]
     path.write_bytes(path.read_bytes()[:1000])
-    with pytest.raises(InputError, match=f"damaged: 1000 bytes, manifest.json says {entry['bytes']}"):
+    with pytest.raises(InputError, match=rf"damaged: sha256 mismatch \(1000 bytes, manifest says {entry['bytes']}\)"):
         shards.open_shards(out).get(entry["shape_ids"][0])
 
 
