@@ -133,19 +133,59 @@ class ACAPReference:
         return one_ring_operator(self.src, self.dst, half_cot[:, None] * e, len(self.vertices))
 
     @functools.cached_property
+    def rhs_blocks(self):
+        """Sparse ``(n, 3n)`` map of gradient entries to right-hand sides, for many parts.
+
+        ``b_i[x] = sum_y sum_j M_y[i, j] T_j[x, y]`` with ``M_y = D_y + diag(sum_j D_y[i, j])``
+        and ``D_y[i, j] = c_ij/2 (p_i - p_j)_y``: the same ``b`` as :attr:`rhs_operator`,
+        with the three ``M_y`` side by side, so one product serves every coordinate of
+        every part (the columns), and entries where the cotangent weight or the edge
+        component vanishes (the template's quad diagonals, its axis-aligned edges) are
+        dropped: 24k entries for the template against 340k.
+        """
+        n = len(self.vertices)
+        e = self.vertices[self.src] - self.vertices[self.dst]
+        d = 0.5 * np.concatenate([self.cot, self.cot])[:, None] * e
+        blocks = []
+        for y in range(3):
+            D = sp.csr_matrix((d[:, y], (self.src, self.dst)), shape=(n, n))
+            blocks.append(D + sp.diags(np.bincount(self.src, d[:, y], minlength=n)))
+        M = sp.hstack(blocks).tocsr()
+        M.eliminate_zeros()
+        M.sort_indices()
+        return M
+
+    @functools.cached_property
     def solver(self):
         """Sparse LU of the Laplacian with vertex 0 pinned (translation fixed), built once."""
-        n_components, _ = sp.csgraph.connected_components(self.laplacian != 0, directed=False)
-        if n_components != 1:
-            raise InputError("reference", f"mesh has {n_components} pieces; decode needs one")
+        self._check_connected()
         reduced = self.laplacian[1:, 1:].tocsc()
         # symmetric minimum-degree ordering: 4x less fill than the default COLAMD here
         return spla.splu(
             reduced, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
         )
 
+    @functools.cached_property
+    def cholesky(self):
+        """Supernodal sparse Cholesky of the pinned Laplacian (``cholespy``, CHOLMOD inside),
+        built once; ``None`` where cholespy is not installed (SuperLU is used instead)."""
+        try:
+            import cholespy
+        except ImportError:  # pragma: no cover - a hard dependency, but decode works without it
+            return None
+        self._check_connected()
+        A = self.laplacian[1:, 1:].tocsr()
+        A.sort_indices()
+        ip, ix = A.indptr.astype(np.int32), A.indices.astype(np.int32)
+        return cholespy.CholeskySolverD(A.shape[0], ip, ix, A.data.astype(np.float64), cholespy.MatrixType.CSR)
+
+    def _check_connected(self):
+        n_components, _ = sp.csgraph.connected_components(self.laplacian != 0, directed=False)
+        if n_components != 1:
+            raise InputError("reference", f"mesh has {n_components} pieces; decode needs one")
+
     def factor_nbytes(self):
-        """Memory of the cached factorisation (L and U factors), in bytes."""
+        """Memory of the cached SuperLU factorisation (L and U factors), in bytes."""
         lu = self.solver
         return sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes for m in (lu.L, lu.U))
 
@@ -170,17 +210,45 @@ class ACAPReference:
         p[1:] = self.solve_pinned(b[1:])
         return p
 
-    def solve_pinned(self, b):
+    def solve_pinned(self, b, backend="auto"):
         """Solve the pinned system (rows and columns 1..n-1): ``(n-1, c) -> (n-1, c)`` float64.
 
-        A few columns per call: SuperLU's multi-column solve slows down sharply past 4
-        (48 columns: 129 ms at once, 25 ms in fours, measured on the template).
+        ``backend``: ``"cholesky"`` (:attr:`cholesky`, every column in one call),
+        ``"superlu"`` (:attr:`solver`, a few columns per call: SuperLU's multi-column
+        solve slows down sharply past 4) or ``"auto"`` (Cholesky where installed).
         """
-        b = np.asarray(b, dtype=np.float64)
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        chol = self.cholesky if backend in ("auto", "cholesky") else None
+        if backend == "cholesky" and chol is None:
+            raise RuntimeError("cholespy is not installed (pip install cholespy)")
+        if chol is not None:
+            out = np.empty_like(b)
+            chol.solve(b, out)
+            return out
         out = np.empty(b.shape)
         for lo in range(0, b.shape[1], SOLVE_COLUMNS):
             out[:, lo : lo + SOLVE_COLUMNS] = self.solver.solve(np.asfortranarray(b[:, lo : lo + SOLVE_COLUMNS]))
         return out
+
+    def decode_columns(self, features):
+        """Decoded positions of ``(k, n, 9)`` features as columns, vertex 0 at the origin.
+
+        The batched path of :func:`decode`: channels first, so every step works on whole
+        contiguous arrays (:func:`gradients_by_entry`), one product with
+        :attr:`rhs_blocks` and one solve for all ``3 k`` columns.
+
+        Returns
+        -------
+        p : (n, 3 k) float   column ``x k + s`` is coordinate ``x`` of part ``s``
+        """
+        k, n = features.shape[:2]
+        f = np.ascontiguousarray(np.transpose(features, (2, 0, 1)), dtype=np.float64)  # (9, k, n)
+        T = gradients_by_entry(f).reshape(3 * k, 3 * n)
+        b = self.rhs_blocks @ T.T  # (n, 3k), columns (x, part)
+        p = np.empty((n, 3 * k))
+        p[0] = 0.0
+        p[1:] = self.solve_pinned(b[1:])
+        return p
 
 
 def one_ring_operator(src, dst, d, n):
@@ -415,34 +483,68 @@ def unpack_features(features):
 
 
 def deformation_from_features(features):
-    """Deformation gradients ``T = exp(K) S`` of features, ``(..., 9) -> (..., 3, 3)``.
-
-    Rodrigues and the product written out per entry: on whole arrays this is several
-    times faster than batched 3x3 matrix products.
-    """
+    """Deformation gradients ``T = exp(K) S`` of features, ``(..., 9) -> (..., 3, 3)``."""
     f = np.asarray(features, dtype=np.float64)
     # channels first and contiguous: elementwise work on strided views is several x slower
-    k01, k02, k12, s00, s01, s02, s11, s12, s22 = np.ascontiguousarray(np.moveaxis(f, -1, 0))
-    wx, wy, wz = -k12, k02, -k01
-    t2 = wx * wx + wy * wy + wz * wz
-    t = np.sqrt(t2)
-    small = t < 1e-4
-    ts = np.where(small, 1.0, t)
-    a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
-    b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / (ts * ts))
-    c = np.cos(t)
-    # R = c I + a skew(w) + b w w^T
-    r00, r11, r22 = c + b * wx * wx, c + b * wy * wy, c + b * wz * wz
-    bxy, bxz, byz = b * wx * wy, b * wx * wz, b * wy * wz
-    r01, r10 = bxy - a * wz, bxy + a * wz
-    r02, r20 = bxz + a * wy, bxz - a * wy
-    r12, r21 = byz - a * wx, byz + a * wx
-    T = np.empty((9,) + f.shape[:-1])
-    for row, (ra, rb, rc) in enumerate(((r00, r01, r02), (r10, r11, r12), (r20, r21, r22))):
-        T[3 * row] = ra * s00 + rb * s01 + rc * s02
-        T[3 * row + 1] = ra * s01 + rb * s11 + rc * s12
-        T[3 * row + 2] = ra * s02 + rb * s12 + rc * s22
-    return np.moveaxis(T, 0, -1).reshape(f.shape[:-1] + (3, 3))
+    channels = np.ascontiguousarray(np.moveaxis(f, -1, 0))
+    T = np.einsum("xk...,ky...->...xy", _rotation_entries(channels), channels[_STRETCH].reshape((3, 3) + f.shape[:-1]))
+    return np.ascontiguousarray(T)
+
+
+#: Channels of the stretch entries ``S[x, y]``, row-major (S is symmetric).
+_STRETCH = [3, 4, 5, 4, 6, 7, 5, 7, 8]
+
+
+def gradients_by_entry(channels):
+    """``T = exp(K) S`` laid out for the batched decode: ``(9, k, n) -> (3, k, 3, n)``.
+
+    ``channels[c, s, v]`` is feature channel ``c`` of vertex ``v`` of part ``s``; the
+    result's ``[x, s, y, v]`` is ``T[x, y]`` of that vertex, so that the transpose of
+    ``reshape(3 k, 3 n)`` is the right operand of :attr:`ACAPReference.rhs_blocks`
+    (the vertex index stays innermost: a strided write with short rows was 4x slower).
+    """
+    k, n = channels.shape[1:]
+    out = np.empty((3, k, 3, n))
+    S = channels[_STRETCH].reshape(3, 3, k, n)
+    np.einsum("xz...,zy...->xy...", _rotation_entries(channels), S, out=out.transpose(0, 2, 1, 3))
+    return out
+
+
+def _rotation_entries(channels):
+    """Rodrigues' rotations ``exp(K)`` of channels-first features: ``(9, ...) -> (3, 3, ...)``.
+
+    ``R = cos(t) I + sin(t)/t [w]x + (1 - cos t)/t^2 w w^T``, written with the half angle
+    (``sin t = 2 s c``, ``1 - cos t = 2 s^2``, ``s, c = sin, cos(t/2)``), which has no
+    cancellation at small angles and needs no branch: at ``t = 0`` both coefficients
+    multiply ``w = 0``. Entry by entry on whole arrays (several times faster than batched
+    3x3 products); the product with ``S`` is one ``einsum`` (3x faster than its 45
+    elementwise operations).
+    """
+    wx, wy, wz = -channels[2], channels[1], -channels[0]
+    t = np.sqrt(wx * wx + wy * wy + wz * wz)
+    s = np.sin(0.5 * t)
+    inv_t = 1.0 / np.maximum(t, 1e-300)
+    a = 2.0 * s * np.cos(0.5 * t) * inv_t
+    b = 2.0 * (s * inv_t) ** 2
+    w = (wx, wy, wz)
+    bw = (b * wx, b * wy, b * wz)
+    R = np.empty((3, 3) + wx.shape)
+    for i in range(3):
+        for j in range(i, 3):
+            np.multiply(bw[i], w[j], out=R[i, j])
+            if j > i:
+                R[j, i] = R[i, j]
+    c = 1.0 - 2.0 * s * s
+    for i in range(3):
+        R[i, i] += c
+    awx, awy, awz = a * wx, a * wy, a * wz  # sin(t)/t [w]x
+    R[0, 1] -= awz
+    R[1, 0] += awz
+    R[0, 2] += awy
+    R[2, 0] -= awy
+    R[1, 2] -= awx
+    R[2, 1] += awx
+    return R
 
 
 def polar(T, tol=1e-13, max_iter=30):
@@ -544,7 +646,7 @@ def encode(reference_vertices, faces, deformed_vertices, consistency="global"):
     return pack_features(omega, S)
 
 
-def decode(features, reference=None, center=None, chunk=8):
+def decode(features, reference=None, center=None, chunk=4):
     """Vertex positions from ACAP features.
 
     Parameters
@@ -557,15 +659,18 @@ def decode(features, reference=None, center=None, chunk=8):
       Where to put each decoded part's vertex mean; default the reference's vertex mean
       (translation is not part of the features).
     chunk : int
-      Parts solved together: small chunks keep the elementwise work in cache and bound
-      memory on large batches (8 measured fastest here).
+      Parts decoded together (their ``3 chunk`` coordinates share one product and one
+      Cholesky solve); small chunks keep the elementwise work in cache and bound memory
+      on large batches (4-6 measured fastest here).
 
     Returns
     -------
     vertices : (n, 3) or (k, n, 3) float
     """
     ref = as_reference(reference)
-    f = np.asarray(features, dtype=np.float64)
+    f = np.asarray(features)
+    if not np.issubdtype(f.dtype, np.floating):
+        f = f.astype(np.float64)
     single = f.ndim == 2
     f = f[None] if single else f
     n = len(ref.vertices)
@@ -579,9 +684,9 @@ def decode(features, reference=None, center=None, chunk=8):
         centers = np.broadcast_to(np.asarray(center, dtype=np.float64).reshape(-1, 3), (len(f), 3))
     out = np.empty((len(f), n, 3))
     for lo in range(0, len(f), chunk):
-        T = deformation_from_features(f[lo : lo + chunk])
-        p = ref.solve(ref.rhs(T)).reshape(n, -1, 3).transpose(1, 0, 2)
-        out[lo : lo + chunk] = p - p.mean(axis=1, keepdims=True) + centers[lo : lo + chunk, None]
+        p = ref.decode_columns(f[lo : lo + chunk])
+        p += centers[lo : lo + chunk].T.ravel() - p.mean(axis=0)
+        out[lo : lo + chunk] = p.reshape(n, 3, -1).transpose(2, 0, 1)
     return out[0] if single else out
 
 

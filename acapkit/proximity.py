@@ -1,8 +1,15 @@
 """Distances between points and triangle surfaces.
 
-Exact point-to-triangle distances (Ericson's region tests, vectorised) with a KD-tree
-over triangle centroids to keep only triangles that can be the closest, so a query costs
-about ``n log m`` rather than ``n * m``.
+- :class:`MeshDistance`: exact point-to-mesh squared distances, closest points and the
+  closest faces through libigl's AABB tree (``igl.AABB``), built once per mesh and
+  reused for every query; :func:`points_to_mesh_distance` and
+  :func:`closest_points_on_mesh` are one-shot wrappers.
+- :func:`closest_points_on_triangles`: point ``i`` against triangle ``i`` (Ericson's
+  region tests, vectorised).
+- :func:`points_to_mesh_distance_reference`: the pure-numpy search that came before
+  libigl (a KD-tree over triangle centroids keeps only triangles that can be the
+  closest), kept as the tests' oracle. libigl gives the same distances to 1e-16 and is
+  8-40x faster (benchmarks/bench_proximity.py), most on long thin CAD triangles.
 """
 
 import numpy as np
@@ -83,8 +90,44 @@ def _closest_on_edges(p, t):
     return best
 
 
+class MeshDistance:
+    """Exact distances from points to one triangle mesh, its AABB tree built once.
+
+    Parameters
+    ----------
+    vertices : (v, 3) float
+    faces : (m, 3) int
+      Any triangles (degenerate ones count as their segment or point); vertices no face
+      uses are not part of the surface.
+    """
+
+    def __init__(self, vertices, faces):
+        import igl  # a hard dependency (setup.cfg); imported here so acapkit loads fast
+
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64).reshape(-1, 3)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+        if len(self.faces) == 0:
+            raise ValueError("a mesh with no faces has no surface to measure distances to")
+        self._tree = igl.AABB()
+        self._tree.init(self.vertices, self.faces)
+
+    def query(self, points):
+        """Squared distances ``(n,)``, closest faces ``(n,) int`` and closest points ``(n, 3)``."""
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(p) == 0:
+            return np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        return self._tree.squared_distance(self.vertices, self.faces, p)
+
+    def distance(self, points):
+        """Distances ``(n,)`` from points ``(n, 3)`` to the surface."""
+        return np.sqrt(self.query(points)[0])
+
+
 def points_to_mesh_distance(points, vertices, faces):
     """Exact distance from each point to the nearest point of a triangle mesh.
+
+    One-shot :class:`MeshDistance` (build a :class:`MeshDistance` to query one mesh
+    several times).
 
     Parameters
     ----------
@@ -95,6 +138,24 @@ def points_to_mesh_distance(points, vertices, faces):
     Returns
     -------
     distance : (n,) float
+    """
+    return MeshDistance(vertices, faces).distance(points)
+
+
+def closest_points_on_mesh(points, vertices, faces):
+    """Closest surface points ``(n, 3)`` and their faces ``(n,) int`` for points ``(n, 3)``."""
+    _, face, closest = MeshDistance(vertices, faces).query(points)
+    return closest, face
+
+
+def points_to_mesh_distance_reference(points, vertices, faces):
+    """Exact distance from each point to a triangle mesh, in numpy: the tests' oracle.
+
+    The implementation before libigl: a mesh vertex bounds each answer from above, the
+    triangles around the nearest centroids sharpen the bound, and every triangle whose
+    bounding sphere reaches into that ball is tested exactly (:func:`closest_points_on_triangles`).
+
+    Parameters and returns as :func:`points_to_mesh_distance`.
     """
     p = np.asarray(points, dtype=np.float64)
     v = np.asarray(vertices, dtype=np.float64)

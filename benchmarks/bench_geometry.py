@@ -31,6 +31,33 @@ def best_of(fn, repeat=20):
     return min(times)
 
 
+def timed(fn):
+    """``(cpu seconds, wall seconds)`` of one call after a warm-up on the first parts.
+
+    CPU time of this process is the figure to read on a shared machine: other processes'
+    load stretches the wall time but not it (cache contention still shows)."""
+    cpu, wall = time.process_time(), time.perf_counter()
+    fn()
+    return time.process_time() - cpu, time.perf_counter() - wall
+
+
+def _rss():
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def decode_superlu(ref, features, chunk=8):
+    """Baseline: the decode before the batched path (340k-entry rhs operator, SuperLU
+    solves of 4 columns at a time), positions re-centred on the template's."""
+    out = np.empty(features.shape[:2] + (3,))
+    n = features.shape[1]
+    for lo in range(0, len(features), chunk):
+        T = acap.deformation_from_features(features[lo : lo + chunk])
+        p = ref.solve(ref.rhs(T)).reshape(n, -1, 3).transpose(1, 0, 2)
+        out[lo : lo + chunk] = p - p.mean(axis=1, keepdims=True) + ref.vertices.mean(axis=0)
+    return out
+
+
 def encode_per_vertex(reference, faces, deformed):
     """Baseline: the reference algorithm written as a loop over one-rings, as in the C++."""
     ref = acap.ACAPReference(reference, faces)
@@ -72,9 +99,13 @@ def main():
     t = time.perf_counter()
     solver = ref.solver
     t_factor = time.perf_counter() - t
+    rss, t = _rss(), time.perf_counter()
+    ref.cholesky
+    t_chol, chol_mib = time.perf_counter() - t, (_rss() - rss) / 2**20
     print(f"  mesh {t_mesh * 1e3:.1f} ms, encode moments + operators {t_ref * 1e3:.1f} ms, "
           f"LU factorisation {t_factor * 1e3:.1f} ms, factor memory {ref.factor_nbytes() / 2**20:.2f} MiB "
-          f"(dense inverse would be {(len(v) - 1) ** 2 * 8 / 2**20:.0f} MiB)")  # fmt: skip
+          f"(dense inverse would be {(len(v) - 1) ** 2 * 8 / 2**20:.0f} MiB); Cholesky (cholespy) "
+          f"{t_chol * 1e3:.1f} ms, {chol_mib:.1f} MiB (process RSS growth)")  # fmt: skip
 
     bar = v * np.array([0.3, 2.0, 0.3])
     part = deform.twist(deform.bend(deform.taper(bar, 0.6), 0.8, toward=2), 3.0)
@@ -92,22 +123,26 @@ def main():
     rhs = np.ascontiguousarray(ref.rhs(acap.deformation_from_features(features)[None])[1:])
     t_dec = best_of(lambda: acap.decode(features))
     t_floor = best_of(lambda: solver.solve(rhs))
+    t_chol = best_of(lambda: ref.solve_pinned(rhs, backend="cholesky"))
     print(f"  decode             {t_dec * 1e3:7.2f} ms   (target <= 3 ms)")
-    print(f"  floor: one pair of triangular solves (3 right-hand sides) {t_floor * 1e3:.2f} ms "
-          f"-> decode / floor = {t_dec / t_floor:.2f}")  # fmt: skip
+    print(f"  one pair of triangular solves (3 right-hand sides): SuperLU {t_floor * 1e3:.2f} ms, "
+          f"Cholesky {t_chol * 1e3:.2f} ms -> decode / Cholesky solve = {t_dec / t_chol:.2f}")  # fmt: skip
 
-    print(f"== batched decode of {args.parts} parts")
+    print(f"== batched decode of {args.parts} parts (CPU seconds of this process, wall in brackets)")
     batch = np.repeat(features[None], args.parts, axis=0)
     batch[:, :, :3] *= np.linspace(0.2, 1.0, args.parts)[:, None, None]  # distinct parts
-    t = time.perf_counter()
-    acap.decode(batch)
-    t_np = time.perf_counter() - t
+    batch = batch.astype(np.float32)  # as stored in shards
+    t_np, w_np = timed(lambda: acap.decode(batch))
+    t_old, w_old = timed(lambda: decode_superlu(ref, batch))
+    same = np.abs(acap.decode(batch[:16]) - decode_superlu(ref, batch[:16])).max()
     tracemalloc.start()
     acap.decode(batch[:64])
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    print(f"  numpy  {t_np:6.2f} s = {t_np / args.parts * 1e3:.2f} ms/part "
-          f"(peak {peak / 2**20:.0f} MiB decoding 64 parts)")  # fmt: skip
+    print(f"  numpy, Cholesky      {t_np / args.parts * 1e3:.3f} ms/part ({w_np / args.parts * 1e3:.3f})   (target <= 0.7)")
+    print(f"  numpy, before        {t_old / args.parts * 1e3:.3f} ms/part ({w_old / args.parts * 1e3:.3f})   "
+          f"baseline: same T, then the 340k-entry rhs operator and SuperLU 4-column solves; same result to {same:.1e}")  # fmt: skip
+    print(f"  memory: peak {peak / 2**20:.0f} MiB of numpy temporaries decoding 64 parts (factors above)")
     try:
         import torch
 
@@ -115,14 +150,12 @@ def main():
 
         torch.set_num_threads(1)
         decoder = ACAPDecoder()
-        x = torch.tensor(batch, dtype=torch.float32)
-        decoder(x[:2])
-        t = time.perf_counter()
-        with torch.no_grad():
-            for lo in range(0, args.parts, 64):
-                decoder(x[lo : lo + 64])
-        t_torch = time.perf_counter() - t
-        print(f"  torch  {t_torch:6.2f} s = {t_torch / args.parts * 1e3:.2f} ms/part (CPU, float32, 64-part batches)")
+        for dtype in (torch.float32, torch.float64):
+            x = torch.tensor(batch, dtype=dtype)
+            with torch.no_grad():
+                t_torch, w_torch = timed(lambda: decoder(x))
+            print(f"  torch {str(dtype)[6:]:7s}        {t_torch / args.parts * 1e3:.3f} ms/part "
+                  f"({w_torch / args.parts * 1e3:.3f})   CPU, all {args.parts} in one call (chunks of {decoder.chunk})")
     except ImportError:
         print("  torch  not installed")
 

@@ -7,8 +7,9 @@ pinned, re-centred to the part centre. The operators come from acapkit's
 module is tested against the numpy decode.
 
 The solve is linear with a symmetric matrix, so its backward pass is the same solve
-applied to the incoming gradient. On CPU it uses acapkit's cached sparse LU; on other
-devices a dense inverse held on the device (one matrix product per batch).
+applied to the incoming gradient. On CPU it uses acapkit's cached sparse Cholesky
+(:attr:`~acapkit.acap.ACAPReference.cholesky`, all of a batch's columns in one solve);
+on other devices a dense inverse held on the device (one matrix product per batch).
 """
 
 import warnings
@@ -17,6 +18,9 @@ import numpy as np
 import torch
 
 from acapkit.acap import as_reference
+
+#: Channels of the stretch entries ``S[x, y]``, row-major (S is symmetric).
+_STRETCH = [3, 4, 5, 4, 6, 7, 5, 7, 8]
 
 
 class _PinnedSolve(torch.autograd.Function):
@@ -95,8 +99,10 @@ class ACAPDecoder(torch.nn.Module):
     reference : Template, ACAPReference or (vertices, faces), optional
       Mesh the features are relative to (default: the template box).
     backend : {"auto", "sparse", "dense"}
-      ``sparse``: scipy LU on the CPU (float64 internally); ``dense``: a dense inverse
+      ``sparse``: acapkit's sparse Cholesky on the CPU (float64 internally); ``dense``: a dense inverse
       on the module's device; ``auto`` picks sparse on CPU, dense elsewhere.
+    chunk : int
+      Parts decoded together; larger batches are split (the result is the same).
 
     Shapes
     ------
@@ -104,13 +110,14 @@ class ACAPDecoder(torch.nn.Module):
       -> FloatTensor (B, V, 3)
     """
 
-    def __init__(self, reference=None, backend="auto"):
+    def __init__(self, reference=None, backend="auto", chunk=8):
         super().__init__()
+        self.chunk = int(chunk)
         if backend not in ("auto", "sparse", "dense"):
             raise ValueError(f"unknown backend {backend!r}")
         self.reference = as_reference(reference)
         self.backend = backend
-        self._rhs = SparseOperator(self.reference.rhs_operator)
+        self._rhs = SparseOperator(self.reference.rhs_blocks)
         self.register_buffer(
             "reference_mean",
             torch.as_tensor(self.reference.vertices.mean(axis=0)),
@@ -126,14 +133,19 @@ class ACAPDecoder(torch.nn.Module):
         if features.dim() != 3 or features.shape[1:] != (self.n_vertices, 9):
             raise ValueError(f"features must be (B, {self.n_vertices}, 9), got {tuple(features.shape)}")
         B, n = features.shape[:2]
-        T = deformation_from_features(features)  # (B, n, 3, 3)
-        b = self._rhs(T.reshape(B, 9 * n).T)  # (3n, B)
-        b = b.reshape(n, 3, B).permute(0, 2, 1).reshape(n, 3 * B)
+        if B > self.chunk:  # a few parts at a time keep the elementwise work in cache (1000 at once: 6x slower)
+            c = None if center is None else center.reshape(B, 3)
+            parts = range(0, B, self.chunk)
+            return torch.cat([self(features[i : i + self.chunk], None if c is None else c[i : i + self.chunk]) for i in parts])
+        # (x, part) rows by (y, vertex) columns: the layout of acapkit's batched decode
+        T = deformation_from_features(features.permute(2, 0, 1), channels_first=True)  # (3, 3, B, n)
+        T = T.permute(0, 2, 1, 3).reshape(3 * B, 3 * n)
+        b = self._rhs(T.T)  # (n, 3B), columns (x, part)
         x = _PinnedSolve.apply(b[1:], self)
         p = torch.cat([torch.zeros_like(b[:1]), x], dim=0)
-        p = p.reshape(n, B, 3).permute(1, 0, 2)
-        target = self.reference_mean.to(p) if center is None else center.reshape(-1, 1, 3)
-        return p - p.mean(dim=1, keepdim=True) + target.reshape(-1, 1, 3)
+        target = self.reference_mean.to(p).expand(B, 3) if center is None else center.reshape(B, 3)
+        p = p - p.mean(dim=0, keepdim=True) + target.T.reshape(1, 3 * B)
+        return p.reshape(n, 3, B).permute(2, 0, 1)
 
     def _use_dense(self, device):
         return self.backend == "dense" or (self.backend == "auto" and device.type != "cpu")
@@ -150,28 +162,28 @@ class ACAPDecoder(torch.nn.Module):
         return torch.as_tensor(x, dtype=b.dtype, device=b.device)
 
 
-def deformation_from_features(features):
-    """``T = exp(K) S`` per vertex: ``(..., 9) -> (..., 3, 3)``, differentiable.
+def deformation_from_features(features, channels_first=False):
+    """``T = exp(K) S`` per vertex, differentiable.
 
-    Same channels and formulas as :func:`acapkit.acap.deformation_from_features`; the
-    small-angle branch avoids the ``sqrt`` at zero so gradients stay finite.
+    ``(..., 9) -> (..., 3, 3)``, or with ``channels_first`` ``(9, ...) -> (3, 3, ...)``
+    (the batched decode's layout: whole contiguous arrays per entry). Same channels and
+    formulas as :func:`acapkit.acap.deformation_from_features`.
     """
-    k01, k02, k12, s00, s01, s02, s11, s12, s22 = features.unbind(-1)
-    wx, wy, wz = -k12, k02, -k01
-    t2 = wx * wx + wy * wy + wz * wz
-    small = t2 < 1e-8
-    t = torch.sqrt(torch.where(small, torch.ones_like(t2), t2))
-    a = torch.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, torch.sin(t) / t)
-    b = torch.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - torch.cos(t)) / (t * t))
-    c = torch.where(small, 1.0 - t2 / 2.0 + t2 * t2 / 24.0, torch.cos(t))
-    R = [
-        [c + b * wx * wx, b * wx * wy - a * wz, b * wx * wz + a * wy],
-        [b * wx * wy + a * wz, c + b * wy * wy, b * wy * wz - a * wx],
-        [b * wx * wz - a * wy, b * wy * wz + a * wx, c + b * wz * wz],
-    ]
-    S = [[s00, s01, s02], [s01, s11, s12], [s02, s12, s22]]
-    rows = [
-        torch.stack([sum(R[r][k] * S[k][col] for k in range(3)) for col in range(3)], dim=-1)
-        for r in range(3)
-    ]
-    return torch.stack(rows, dim=-2)
+    if not channels_first:
+        return deformation_from_features(torch.movedim(features, -1, 0), True).movedim(0, -1).movedim(0, -1)
+    f = features.contiguous()
+    wx, wy, wz = -f[2], f[1], -f[0]
+    # half-angle Rodrigues (as numpy's): no cancellation at small angles; the angle is
+    # sqrt(t^2 + 1e-24), so its gradient is finite at zero (both coefficients multiply w)
+    t = torch.sqrt(wx * wx + wy * wy + wz * wz + 1e-24)
+    s = torch.sin(0.5 * t)
+    a = 2.0 * s * torch.cos(0.5 * t) / t
+    b = 2.0 * (s / t) ** 2
+    c = 1.0 - 2.0 * s * s
+    bx, by, bz = b * wx, b * wy, b * wz
+    bxy, bxz, byz = bx * wy, bx * wz, by * wz
+    ax, ay, az = a * wx, a * wy, a * wz
+    R = torch.stack([c + bx * wx, bxy - az, bxz + ay, bxy + az, c + by * wy, byz - ax, bxz - ay, byz + ax, c + bz * wz])
+    S = f[_STRETCH]
+    R, S = R.reshape((3, 3) + f.shape[1:]), S.reshape((3, 3) + f.shape[1:])
+    return (R[:, :, None] * S[None]).sum(1)  # 2x faster than einsum's batched products here

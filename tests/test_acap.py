@@ -146,9 +146,34 @@ def test_batch_decode_equals_single():
 def test_pinned_solve_in_column_chunks_equals_one_solve(rng):
     ref = T.acap
     b = rng.normal(size=(len(T.vertices) - 1, 2 * acap.SOLVE_COLUMNS + 1))
-    x = ref.solve_pinned(b)
+    x = ref.solve_pinned(b, backend="superlu")
     assert np.abs(x - ref.solver.solve(b)).max() < 1e-9 * np.abs(x).max()
     assert np.abs(ref.laplacian[1:, 1:] @ x - b).max() < 1e-8 * np.abs(b).max()
+
+
+def test_cholesky_solve_equals_superlu_for_many_columns(rng):
+    ref = T.acap
+    b = rng.normal(size=(len(T.vertices) - 1, 3 * 40))
+    x = ref.solve_pinned(b, backend="cholesky")
+    assert np.abs(x - ref.solve_pinned(b, backend="superlu")).max() < 1e-10 * np.abs(x).max()
+    assert np.abs(ref.laplacian[1:, 1:] @ x - b).max() < 1e-8 * np.abs(b).max()
+
+
+def test_batched_rhs_equals_the_per_edge_operator(rng):
+    ref = T.acap
+    feats = acap.IDENTITY_FEATURE + rng.normal(scale=0.3, size=(5, len(T.vertices), 9))
+    blocks = acap.gradients_by_entry(np.ascontiguousarray(feats.transpose(2, 0, 1)))
+    b = ref.rhs_blocks @ blocks.reshape(15, -1).T  # columns (coordinate, part)
+    expected = ref.rhs(acap.deformation_from_features(feats))  # columns (part, coordinate)
+    assert np.abs(b.reshape(-1, 3, 5).transpose(0, 2, 1).reshape(-1, 15) - expected).max() < 1e-13
+    assert ref.rhs_blocks.nnz < ref.rhs_operator.nnz / 10
+
+
+def test_rotations_at_zero_and_near_pi_match_rodrigues(rng):
+    omega = np.vstack([np.zeros(3), [1e-9, 0, 0], rng.normal(size=(50, 3)), [np.pi - 1e-7, 0, 0]])
+    f = acap.pack_features(omega, np.broadcast_to(np.eye(3), (len(omega), 3, 3)))
+    got = acap.deformation_from_features(f)
+    assert np.abs(got - Rotation.from_rotvec(omega).as_matrix()).max() < 1e-14
 
 
 def test_any_reference_mesh_round_trips(rng):

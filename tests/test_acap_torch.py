@@ -61,3 +61,13 @@ def test_gradients_from_features_match_numpy_including_zero_rotation():
 def test_rejects_wrong_shapes():
     with pytest.raises(ValueError, match="features must be"):
         ACAPDecoder()(torch.zeros(2, 10, 9))
+
+
+def test_large_batches_are_decoded_in_chunks_with_the_same_result():
+    f = np.concatenate([sample_features()] * 4)  # 12 parts, chunks of 5
+    centers = np.arange(36.0).reshape(12, 3)
+    got = ACAPDecoder(chunk=5)(torch.tensor(f), torch.tensor(centers)).numpy()
+    assert np.abs(got - acap.decode(f, center=centers)).max() < 1e-10
+    x = torch.tensor(f, requires_grad=True)
+    ACAPDecoder(chunk=5)(x).sum().backward()
+    assert torch.isfinite(x.grad).all()
