@@ -59,6 +59,9 @@ class Options:
                                that start's distance to the part is below this fraction of
                                the straight box's (0: always the straight box); the bent start
                                already covers the part, so the reverse term is off from it
+    fold_free_refit : bool     where the result still folds after the untangle, fit the last
+                               level again from its start with steps that fold nothing new
+                               (:func:`_fold_free_step`) and keep whichever folds less
     seed : int                 sampling seed (results are deterministic)
     report_samples : int       surface samples per side for the quality report
     """
@@ -70,6 +73,7 @@ class Options:
     min_facing: float = 0.3
     local_model: str = "affine"
     bent_start: float = 0.9
+    fold_free_refit: bool = True
     seed: int = 0
     report_samples: int = 10000
 
@@ -167,6 +171,7 @@ class _Level:
         e = vertices[ref.src] - vertices[ref.dst]
         self.arap_operator = acap.one_ring_operator(ref.src, ref.dst, e, n)
         self.neighbors = topology.adjacency(ref.edges, n)
+        self.face_normals = _face_normals(vertices, faces)
         self.degree = np.asarray(self.neighbors.sum(axis=1)).ravel()
         # faces around each vertex, padded with -1 (closest-point queries)
         vf = topology.vertex_face_incidence(faces, n).tocsr()
@@ -254,10 +259,21 @@ def register(vertices, faces, options=Options(), source="part"):
     x, previous = None, None
     for segments, iterations, rigid0, rigid1 in options.levels:
         level = _level(segments)
-        x = place(level.vertices) if x is None else _upsampling(segments, previous) @ x
+        if x is None:
+            x = place(level.vertices)
+        else:  # interpolating a coarse fit folds a few fine faces where it bends sharply
+            x, _ = _untangle(_upsampling(segments, previous) @ x, level, target.project)
+        level_start = x
         x = _fit_level(level, x, B, target, reverse, iterations, (rigid0, rigid1), options)
         previous = segments
     x, untangle_steps = _untangle(x, level, target.project)
+    refit = None
+    if options.fold_free_refit and _folded_faces(level, x).any():
+        y = _fit_level(level, level_start, B, target, reverse, iterations, (rigid0, rigid1), options, fold_free=True)
+        y, steps = _untangle(y, level, target.project)
+        refit = bool(_folded_faces(level, y).sum() < _folded_faces(level, x).sum())
+        if refit:
+            x, untangle_steps = y, steps
     registered = x * scale + centre
     seconds = time.perf_counter() - start
     report = quality_report(registered, v, f, options.report_samples, options.seed, box=box)
@@ -265,6 +281,7 @@ def register(vertices, faces, options=Options(), source="part"):
         cleaning=notes,
         start=start_name,
         untangle_steps=untangle_steps,
+        fold_free_refit=refit,
         seconds=round(seconds, 4),
         report_seconds=round(time.perf_counter() - start - seconds, 4),
     )
@@ -289,8 +306,9 @@ class _Target:
         return points - np.einsum("ij,ij->i", points - s, nrm)[:, None] * nrm
 
 
-def _fit_level(level, x, B, target, reverse, iterations, rigidity, options):
-    """Gauss-Newton iterations of the non-rigid ICP on one template resolution."""
+def _fit_level(level, x, B, target, reverse, iterations, rigidity, options, fold_free=False):
+    """Gauss-Newton iterations of the non-rigid ICP on one template resolution
+    (``fold_free``: each step through :func:`_fold_free_step`)."""
     n = len(x)
     faces = level.faces
     rest = level.vertices @ B.T
@@ -331,8 +349,48 @@ def _fit_level(level, x, B, target, reverse, iterations, rigidity, options):
             M, _ = acap.polar(cov)  # ARAP: edge lengths kept, so compression buckles
         rhs += lam * level.arap_rhs(M @ B)
         A = ((2.0 * lam) * level.laplacian + data).tocsr()
-        x = _block_cg(A, rhs, x)
+        step = _block_cg(A, rhs, x)
+        x = _fold_free_step(level, x, step) if fold_free else step
     return x
+
+
+def _fold_free_step(level, x, proposal, rings=2, max_tries=6):
+    """Move ``x`` to ``proposal`` except where that would fold a face that ``x`` does not.
+
+    Vertices of the faces the step would fold (inverted, or with a corner whose
+    deformation gradient has ``det <= 0``) and ``rings`` rings around them keep their
+    positions this iteration, the held region growing until nothing new folds; the next
+    iteration tries them again. Faces already folded at ``x`` do not count, and ``x``
+    itself is the last candidate, so the result never folds more than ``x``. (Halving
+    the held vertices' steps instead of holding them was less accurate on the CAD slabs:
+    Chamfer 1.1e-4 against 8e-5 of the diagonal.)
+
+    Returns
+    -------
+    (n, 3) float   the accepted positions
+    """
+    before = _folded_faces(level, x)
+    held = np.zeros(len(x), dtype=bool)
+    for _ in range(max_tries):
+        y = np.where(held[:, None], x, proposal)
+        new = _folded_faces(level, y) & ~before
+        if not new.any():
+            return y
+        held[level.faces[new].ravel()] = True
+        for _ in range(rings):
+            held |= (level.neighbors @ held.astype(np.float64)) > 0
+    return x
+
+
+def _folded_faces(level, x):
+    """``(m,) bool``: faces of a level inverted (:func:`count_inverted`'s test) or with a
+    corner whose one-ring deformation gradient has ``det <= 0`` (a reflected ACAP feature)."""
+    T = level.acap.deformation_gradients(x)
+    cof = acap.cofactors(T[level.faces].mean(axis=1))
+    predicted = np.einsum("fij,fj->fi", cof, level.face_normals)
+    folded = np.einsum("fi,fi->f", predicted, _face_normals(x, level.faces)) <= 0
+    det = np.linalg.det(T)
+    return folded | (det[level.faces] <= 0).any(axis=1)
 
 
 def _rest_moment_inverse(level, B, normal_pairs):
@@ -486,14 +544,15 @@ def outward_normals(vertices, faces, frame):
 
 
 def _untangle(x, level, project, max_steps=30, rings=3):
-    """Relax fold-overs: Laplacian-smooth the vertices around inverted faces (and
-    ``rings`` rings beyond), re-project them onto the target, until none is left.
+    """Relax fold-overs: Laplacian-smooth the vertices around folded faces
+    (:func:`_folded_faces`, and ``rings`` rings beyond), re-project them onto the target,
+    until none is left.
 
     Returns the relaxed vertices and the number of steps taken (0: nothing to do).
     """
     faces = level.faces
     for step in range(max_steps):
-        bad = _inverted_faces(x)
+        bad = _folded_faces(level, x)
         if not bad.any():
             return x, step
         region = np.zeros(len(x), dtype=bool)
