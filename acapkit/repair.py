@@ -21,7 +21,7 @@ from acapkit.extras import require
 log = logging.getLogger(__name__)
 
 #: target edge length of the remeshing, percent of the bounding-box diagonal
-TARGET_EDGE_PERCENT = 1.0
+TARGET_EDGE_PERCENT = 2.0
 #: remeshing iterations
 ITERATIONS = 4
 
@@ -31,8 +31,9 @@ def repair(vertices, faces, target_edge_percent=TARGET_EDGE_PERCENT, iterations=
     """Weld, clean and (by default) isotropically remesh a triangle soup.
 
     Steps: merge vertices closer than 1e-6 of the diagonal, drop duplicate, zero-area
-    and unreferenced elements, repair non-manifold edges and vertices, then explicit
-    isotropic remeshing to an edge of ``target_edge_percent`` of the diagonal.
+    and unreferenced elements, repair non-manifold edges and vertices, orient each
+    connected piece's faces coherently, then explicit isotropic remeshing to an edge of
+    ``target_edge_percent`` of the diagonal.
 
     Parameters
     ----------
@@ -66,6 +67,7 @@ def repair(vertices, faces, target_edge_percent=TARGET_EDGE_PERCENT, iterations=
     ms.meshing_remove_unreferenced_vertices()
     ms.meshing_repair_non_manifold_edges()
     ms.meshing_repair_non_manifold_vertices()
+    ms.meshing_re_orient_faces_coherently()  # one winding per connected piece (registration flips pieces whole)
     if remesh:
         ms.meshing_isotropic_explicit_remeshing(iterations=iterations,
                                                 targetlen=pymeshlab.PercentageValue(target_edge_percent))  # fmt: skip

@@ -79,8 +79,8 @@ def show(meshes, colors=None, title="acapkit"):
         raise InputError("display", "no display to open a window on ($DISPLAY is unset): use --png PATH")
     geometries = []
     for k, (vertices, faces) in enumerate(meshes):
-        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)),
-                                         o3d.utility.Vector3iVector(np.asarray(faces, dtype=np.int32)))  # fmt: skip
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.array(vertices, dtype=np.float64)),
+                                         o3d.utility.Vector3iVector(np.array(faces, dtype=np.int32)))  # fmt: skip
         mesh.compute_vertex_normals()
         mesh.paint_uniform_color(np.asarray(colors[k] if colors is not None else label_color(k), dtype=np.float64))
         geometries.append(mesh)

@@ -1,3 +1,50 @@
-"""dsgnet: DSG-Net in torch (model, training, applications), reading acapkit's shards."""
+"""dsgnet: DSG-Net in torch (model, training, applications), reading acapkit's shards.
 
-__version__ = "0.1.0"
+From Python (docs/api.md)::
+
+    import dsgnet
+    run = dsgnet.load_run("demo/run")
+    shape = dsgnet.mix(run, structure="s00_g0000", geometry="s21_g0001")
+    dsgnet.save(shape, "mixed/")
+
+The names below load lazily, so ``import dsgnet`` (and ``dsgnet --help``) does not pay for
+torch until a function is used.
+"""
+
+import importlib
+from importlib import metadata as _metadata
+
+try:
+    __version__ = _metadata.version("acapkit")
+except _metadata.PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"
+
+#: public name -> (the module that defines it, its name there)
+_EXPORTS = {
+    "LoadedRun": ("dsgnet.runs", "LoadedRun"),
+    "ShapeGeometry": ("dsgnet.apps", "ShapeGeometry"),
+    "TrainOptions": ("dsgnet.train", "Options"),
+    "TrainRun": ("dsgnet.train", "Run"),
+    "decode": ("dsgnet.api", "decode"),
+    "generate": ("dsgnet.api", "generate"),
+    "interpolate": ("dsgnet.api", "interpolate"),
+    "load_run": ("dsgnet.runs", "load_run"),
+    "mix": ("dsgnet.api", "mix"),
+    "reconstruct": ("dsgnet.api", "reconstruct"),
+    "save": ("dsgnet.api", "save"),
+    "stored": ("dsgnet.api", "stored"),
+}
+
+__all__ = ["LoadedRun", "ShapeGeometry", "TrainOptions", "TrainRun", "__version__", "decode", "generate",
+           "interpolate", "load_run", "mix", "reconstruct", "save", "stored"]  # fmt: skip
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        module, attribute = _EXPORTS[name]
+        return getattr(importlib.import_module(module), attribute)
+    raise AttributeError(f"module 'dsgnet' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
