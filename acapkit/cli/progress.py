@@ -90,5 +90,9 @@ class Progress:
 
     def done(self):
         if self._bar is not None:
+            if not self.live:  # the last count once, without close() printing it again
+                if self._bar.last_print_n != self._bar.n:
+                    self._bar.refresh()
+                self._bar.leave = False
             self._bar.close()
             self._bar = None
