@@ -46,7 +46,10 @@ def main(argv=None):
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
 
-    run = dsgnet.load_run(args.run or tiny_run(args.out, args.steps))
+    try:
+        run = dsgnet.load_run(args.run or tiny_run(args.out, args.steps))
+    except acapkit.InputError as exc:  # not a run folder, shards missing, a checkpoint of another network
+        raise SystemExit(f"error: {exc}") from None
     a = args.structure or run.shards.ids[0]
     b = args.geometry or run.shards.ids[-1]
     mixed = dsgnet.mix(run, structure=a, geometry=b)  # ShapeGeometry: vertices (P, 5402, 3), labels, tree
