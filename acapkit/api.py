@@ -252,4 +252,3 @@ def coverage_quality(generated: Sequence[ArrayLike], references: Sequence[ArrayL
     from acapkit.metrics import coverage_quality as _cq
 
     return _cq(generated, references, workers=workers)
-

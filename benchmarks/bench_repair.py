@@ -5,10 +5,11 @@ Each procedural part is turned into a PartNet-like soup: every triangle keeps it
 three corners, each corner moved by up to 1e-7 of the diagonal (so exact welding finds
 nothing to merge), a third of the triangles wound the other way, and one triangle in ten
 duplicated. It is registered as is and after :func:`acapkit.repair.repair`, with
-several sampling seeds (registration's result varies with its surface samples). Both results are scored against the *original soup* by the
-same quality report (symmetric Chamfer mean and Hausdorff over the diagonal, on 10k
-samples per side; inverted triangles = fold-overs); time includes the repair. Single
-thread. Needs the [remesh] extra.
+several sampling seeds (registration's result varies with its surface samples). Both
+results are scored against the *original soup* by the same quality report (symmetric
+Chamfer mean and Hausdorff over the diagonal, on 10k samples per side; inverted
+triangles = fold-overs); time includes the repair. Single thread. Needs the [remesh]
+extra.
 """
 
 import os

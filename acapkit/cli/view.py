@@ -9,7 +9,8 @@ from acapkit.errors import AcapkitError
 @main.command()
 @click.argument("target", type=click.Path(exists=False))
 @click.argument("shape_id", required=False)
-@click.option("--registered", is_flag=True, help="From shards: the stored registered vertices, not the decoded features.")
+@click.option("--registered", is_flag=True,
+              help="From shards: the stored registered vertices, not the decoded features.")
 @click.option("--png", "png", type=click.Path(dir_okay=False), default=None,
               help="Write a picture here instead of opening a window (headless, no Open3D needed).")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
