@@ -285,11 +285,20 @@ def pca_obb(points, source="points"):
     return _box_in_frame(p, rotation)
 
 
+#: Points whose spread across their best plane is below this fraction of the largest
+#: spread are flat: their box is the minimum-area rectangle in that plane.
+FLAT_RELATIVE_SPREAD = 1e-6
+
+
 def _tight_box(p):
     """Minimal-volume box of sorted unique points, canonical frame, no size floor."""
     spread = np.linalg.svd(p - p.mean(axis=0), compute_uv=False) if len(p) > 1 else np.zeros(3)
     scale = max(spread[0], 1e-300)
     rank = int((spread > 1e-9 * scale).sum()) if spread[0] > 0 else 0
+    if rank >= 2 and spread[2] <= FLAT_RELATIVE_SPREAD * scale:
+        # flat: the volume search degenerates (every box has zero volume), so minimise the
+        # area in the plane instead; the thickness is the spread across it
+        return _box_in_frame(p, _flat_frame(p))
     if rank >= 2:
         import trimesh
 
@@ -336,6 +345,32 @@ def _orientation_points(p):
         thinned = hull[np.sort(keep)]
         cell *= 1.5
     return thinned
+
+
+def _flat_frame(p):
+    """Frame ``(3, 3)`` of the minimum-area rectangle of nearly coplanar points in their
+    plane (rotating calipers: one side of the optimum lies along a hull edge), the plane
+    normal as the third axis."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    centered = p - p.mean(axis=0)
+    _, _, vt = np.linalg.svd(centered, full_matrices=True)
+    q = centered @ vt[:2].T
+    try:
+        hull = q[ConvexHull(q).vertices]
+    except (QhullError, ValueError):
+        hull = q
+    edges = np.roll(hull, -1, axis=0) - hull
+    edges = edges[np.linalg.norm(edges, axis=1) > 0]
+    best, best_area = np.array([1.0, 0.0]), np.inf
+    for e in edges / np.linalg.norm(edges, axis=1, keepdims=True):
+        local = hull @ np.stack([e, [-e[1], e[0]]], axis=1)
+        area = float(np.prod(np.ptp(local, axis=0)))
+        if area < best_area * (1.0 - 1e-12):
+            best, best_area = e, area
+    u = best @ vt[:2]
+    v = np.array([-best[1], best[0]]) @ vt[:2]
+    return _right_handed(np.stack([u, v, np.cross(u, v)], axis=1))
 
 
 def _box_in_frame(p, rotation):

@@ -104,7 +104,7 @@ def cad_leg(size=(0.04, 0.78, 0.08), taper=0.6, bend=0.0, chamfer=0.006, station
     its section at the top and bent sideways (along x) by ``bend`` of its length.
 
     Coarse: an octagon section and ``stations`` rings along the length, so the sides are
-    strips of triangles about 50 times longer than wide (240 faces for the defaults).
+    strips of triangles 8-14 times longer than wide (240 faces for the defaults).
     """
     w, h, d = np.asarray(size, dtype=np.float64) / 2.0
     c = chamfer

@@ -62,6 +62,11 @@ class Options:
     fold_free_refit : bool     where the result still folds after the untangle, fit the last
                                level again from its start with steps that fold nothing new
                                (:func:`_fold_free_step`) and keep whichever folds less
+    min_thickness : float      the registration box's smallest edge, as a fraction of its
+                               largest: the template squashed thinner than about 3e-3 has
+                               reflected ACAP features at its corners (det <= 0) before any
+                               fitting, so flat parts are registered onto a box this thick
+                               (their Chamfer distance is then about half of it)
     seed : int                 sampling seed (results are deterministic)
     report_samples : int       surface samples per side for the quality report
     """
@@ -74,6 +79,7 @@ class Options:
     local_model: str = "affine"
     bent_start: float = 0.9
     fold_free_refit: bool = True
+    min_thickness: float = 4e-3
     seed: int = 0
     report_samples: int = 10000
 
@@ -240,20 +246,22 @@ def register(vertices, faces, options=Options(), source="part"):
         raise ValueError(f"unknown local_model {options.local_model!r} (affine or rigid)")
     start = time.perf_counter()
     v, f, notes = clean_mesh(vertices, faces, source)
-    box = obb.fit_obb(v, source=source)
+    box = obb.fit_obb(v, min_relative_size=max(options.min_thickness, obb.MIN_RELATIVE_SIZE), source=source)
     # normalised frame: centred on the box, unit bounding-box diagonal
     centre = box.center
     scale = float(np.linalg.norm(np.ptp(v, axis=0)))
     target_v = (v - centre) / scale
     samples, sample_faces = sample_surface(target_v, f, options.samples, options.seed, return_faces=True)
     normals = outward_normals(target_v, f, (box.rotation, box.size / scale))[sample_faces]
+    samples, normals, flat = _two_sided_if_flat(samples, normals, target_v, f, box, scale, seed=options.seed)
     reverse = samples[:: max(1, len(samples) // options.reverse_samples)]
 
     # the template placed in the box (the regulariser's rest shape): x = B p, B = R diag(size) * 2
     B = box.rotation * (box.size * 2.0) / scale
     spacing = np.sqrt(topology.face_areas(target_v, f).sum() / len(samples))  # between samples
     target = _Target(samples, normals, spacing)
-    place, start_name = _start(samples, box.rotation, box.size / scale, B, options.bent_start)
+    # a sheet has no centre curve to bend along: flat parts start from the box
+    place, start_name = _start(samples, box.rotation, box.size / scale, B, 0.0 if flat else options.bent_start)
     if start_name == "bent":
         options = replace(options, reverse_weight=0.0)
     x, previous = None, None
@@ -280,12 +288,77 @@ def register(vertices, faces, options=Options(), source="part"):
     report.update(
         cleaning=notes,
         start=start_name,
+        flat=flat,
         untangle_steps=untangle_steps,
         fold_free_refit=refit,
         seconds=round(seconds, 4),
         report_seconds=round(time.perf_counter() - start - seconds, 4),
     )
     return Registration(registered, box, report)
+
+
+def _two_sided_if_flat(samples, normals, target_v, target_f, box, scale, rim_samples=2000, seed=0):
+    """For a flat part (thinner than the registration box's minimum thickness), the target
+    as the box sees it: a slab of the box's thickness around the part's outline.
+
+    A zero-thickness sheet has one surface and one normal per face, and no rim; the
+    template is a closed box, so without this its far side has nothing facing it to fit
+    and its near side is pulled through the sheet onto the far side (every triangle
+    inverted). The samples are put on the part's mid-plane, every other one moved half
+    the box's thickness to each side, facing out; ``rim_samples`` of them go to the
+    outline (edges whose faces all lie on one side in the plane), spread across the
+    thickness, facing out in the plane, so the box's sides have a rim to fit.
+
+    Returns
+    -------
+    samples, normals : (s, 3) float   unchanged where the part is not flat
+    flat : bool
+    """
+    k = int(np.argmin(box.size))
+    axis = box.rotation[:, k]
+    height = target_v @ axis
+    half = 0.5 * box.size[k] / scale
+    if np.ptp(height) >= (1.0 - 1e-6) * 2.0 * half:  # the box is the part's own: not flat
+        return samples, normals, False
+    mid = float(np.median(height))
+    plane = samples - np.outer(samples @ axis - mid, axis)
+    rim, rim_normals = _outline_samples(target_v, target_f, axis, rim_samples, seed)
+    n = len(samples) - len(rim)
+    top, bottom = plane[0:n:2], plane[1:n:2]
+    rng = np.random.default_rng(seed)
+    across = rng.uniform(-half, half, len(rim))
+    rim = rim - np.outer(rim @ axis - mid, axis) + across[:, None] * axis
+    out = np.vstack([top + half * axis, bottom - half * axis, rim])
+    facing = np.vstack([np.broadcast_to(axis, top.shape), np.broadcast_to(-axis, bottom.shape), rim_normals])
+    return out, facing, True
+
+
+def _outline_samples(vertices, faces, axis, count, seed):
+    """Points ``(c, 3)`` on the outline of a flat mesh seen along ``axis`` (edges whose
+    faces all lie on one side of them), by length, and their outward in-plane normals."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    opposite = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]])
+    key = np.sort(e, axis=1)  # sides relative to each edge's one direction
+    a, b = vertices[key[:, 0]], vertices[key[:, 1]]
+    side = np.sign(np.cross(b - a, vertices[opposite] - a) @ axis)
+    _, group = np.unique(key, axis=0, return_inverse=True)
+    group = group.ravel()
+    lo = np.full(group.max() + 1, np.inf)
+    hi = np.full(group.max() + 1, -np.inf)
+    np.minimum.at(lo, group, side)
+    np.maximum.at(hi, group, side)
+    outline = np.flatnonzero(lo[group] == hi[group])
+    outline = outline[np.unique(group[outline], return_index=True)[1]]  # one half-edge per edge
+    if len(outline) == 0 or count <= 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    a, b, s = a[outline], b[outline], side[outline]
+    length = np.linalg.norm(b - a, axis=1)
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(outline), size=count, p=length / length.sum())
+    t = rng.uniform(0.0, 1.0, count)[:, None]
+    out = np.cross(b - a, axis) * s[:, None]  # in the plane, away from the faces
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+    return a[pick] + t * (b[pick] - a[pick]), out[pick]
 
 
 class _Target:
@@ -460,7 +533,11 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
       faces whose normal points against the normal the local deformation predicts
       (``cof(T) n`` with ``T`` the mean vertex deformation gradient); ``min_det``: the
       smallest per-vertex deformation-gradient determinant relative to the template
-      placed in ``box`` (1 = volume kept, <= 0 = inverted); ``diagonal``.
+      placed in ``box`` (1 = volume kept, <= 0 = inverted); ``folded``: any inverted
+      triangle or ``min_det <= 0`` (a vertex whose ACAP feature is a reflection);
+      ``acap_roundtrip_mean`` / ``acap_roundtrip_max``: vertex distances between the
+      registered template and the decode of its ACAP encoding (:func:`acap_round_trip`);
+      ``diagonal``.
     """
     t = get_template()
     diag = float(np.linalg.norm(np.ptp(target_vertices, axis=0)))
@@ -473,15 +550,34 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
     det = np.linalg.det(T)
     if box is not None:
         det = det / np.linalg.det(box.rotation * (box.size * 2.0))
+    round_trip = acap_round_trip(registered) * np.linalg.norm(np.ptp(registered, axis=0)) / diag
     return {
         "chamfer_mean": float(0.5 * (d_ab.mean() + d_ba.mean())),
         "chamfer_mean_sq": float(0.5 * ((d_ab**2).mean() + (d_ba**2).mean())),
         "hausdorff": float(max(d_ab.max(), d_ba.max())),
         "inverted_triangles": int(inverted),
         "min_det": float(det.min()),
+        "folded": bool(inverted > 0 or det.min() <= 0),
+        "acap_roundtrip_mean": float(round_trip.mean()),
+        "acap_roundtrip_max": float(round_trip.max()),
         "diagonal": diag,
         "samples": int(samples),
     }
+
+
+def acap_round_trip(registered):
+    """Per-vertex distance ``(5402,)`` between a registered template and the decode of its
+    ACAP features (encode, then decode about the same centre), over the registered
+    template's bounding-box diagonal.
+
+    Exact (1e-10) for similarity transforms; for a registration it measures how much of
+    the shape the features can carry back: about 1e-4 on smooth parts, and large where
+    a fold gives a vertex a reflected feature.
+    """
+    t = get_template()
+    x = np.asarray(registered, dtype=np.float64)
+    decoded = acap.decode(acap.encode(t.vertices, t.faces, x), reference=t, center=x.mean(axis=0))
+    return np.linalg.norm(decoded - x, axis=1) / float(np.linalg.norm(np.ptp(x, axis=0)))
 
 
 def count_inverted(registered, gradients=None):

@@ -48,7 +48,7 @@ FEATURE_DTYPES = ("float32", "float16")
 COMPRESSIONS = ("none", "gzip")
 CHANNELS = ("K01", "K02", "K12", "S00", "S01", "S02", "S11", "S12", "S22")
 #: Registration report keys whose distribution :func:`summarize` reports.
-ERROR_KEYS = ("chamfer_mean", "hausdorff", "decode_error")
+ERROR_KEYS = ("chamfer_mean", "hausdorff", "decode_error", "acap_roundtrip_mean", "acap_roundtrip_max")
 _SHARD_NAME = re.compile(r"^shard-\d{5}-[0-9a-f]{8}\.h5$")
 
 
@@ -1051,7 +1051,8 @@ def registration_stats(reports):
     Returns
     -------
     dict: per key of :data:`ERROR_KEYS` present, ``count, p50, p90, p99, max``;
-    ``inverted_triangles``: ``count, total, parts_with_any``; ``min_det``: ``count, min``.
+    ``inverted_triangles``: ``count, total, parts_with_any``; ``min_det``: ``count, min``;
+    ``folded`` (parts whose registration report flags a fold): ``count, parts``.
     """
     out = {}
     for key in ERROR_KEYS:
@@ -1067,6 +1068,9 @@ def registration_stats(reports):
     min_det = [float(r["min_det"]) for r in reports if _is_number(r.get("min_det"))]
     if min_det:
         out["min_det"] = {"count": len(min_det), "min": min(min_det)}
+    folded = [bool(r["folded"]) for r in reports if isinstance(r.get("folded"), bool)]
+    if folded:
+        out["folded"] = {"count": len(folded), "parts": sum(folded)}
     return out
 
 

@@ -1,8 +1,11 @@
-"""`acapkit preprocess` and `acapkit demo` (they compose the layers, so they live here)."""
+"""`acapkit preprocess` and `acapkit demo` (they compose the layers, so they live here).
+
+They join the `acapkit` command line through the ``acapkit.commands`` entry points
+(setup.cfg), and :data:`main` groups them for ``python -m pipelines``.
+"""
 
 import click
 
-from acapkit.cli import main
 from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
 from acapkit.shards import WriteError
@@ -14,7 +17,7 @@ from pipelines.stages import Params
 WRITE_FAILED = 74
 
 
-@main.command(name="preprocess")
+@click.command(name="preprocess")
 @click.argument("input_dir", type=click.Path(file_okay=False))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Folder for the shards.")
 @click.option("--workers", type=click.IntRange(min=1), default=None, help="Local processes [default: all cores].")
@@ -27,8 +30,10 @@ WRITE_FAILED = 74
 @click.option("--shard-size-mb", "shard_mb", type=click.FloatRange(min=0, min_open=True), default=SHARD_MB,
               show_default=True, help="Start a new shard before a shape that would take the part arrays "
               "past this many MiB (at most 256 shapes per shard either way).")
+@click.option("--repair", is_flag=True, help="Clean and isotropically remesh each part before registering it "
+              "(pymeshlab, GPL: pip install 'acapkit[remesh]'); about a second more per part.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
-def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, shard_mb, quiet):
+def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, shard_mb, repair, quiet):
     """Turn PartNet-format shape folders into HDF5 shards for training.
 
     INPUT_DIR holds one folder per shape (result_after_merging.json or result.json plus
@@ -48,11 +53,18 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     """
     if executor == "dask" and not scheduler:
         raise click.UsageError("--executor dask needs --scheduler ADDRESS")
+    if repair:
+        from acapkit.extras import MissingExtra, require
+
+        try:  # before any work: one line, not one rejection per part
+            require("pymeshlab", "remesh", "--repair")
+        except MissingExtra as exc:
+            raise click.ClickException(str(exc)) from None
     try:
         total = len(find_shapes(input_dir))
         bar = Progress(total, quiet, label="shapes")
         summary = preprocess(
-            input_dir, out_dir, Params(category=category), workers=workers, executor=executor,
+            input_dir, out_dir, Params(category=category, repair=repair), workers=workers, executor=executor,
             scheduler=scheduler, progress=lambda outcome: bar.advance(),
             log=None if quiet else (lambda line: bar.echo(line, err=True)), shard_mb=shard_mb, resume=resume,
         )  # fmt: skip
@@ -88,6 +100,12 @@ def _print_summary(s, out_dir):
         p = s["registration_chamfer_percentiles"]
         rows.append(("chamfer / diag", f"p50 {p['p50']:.2e}  p90 {p['p90']:.2e}  max {p['p100']:.2e}"))
     rows.append(("inverted triangles", s["inverted_triangles"]))
+    if s.get("registration_roundtrip"):
+        rt = s["registration_roundtrip"]
+        rows.append(("ACAP round trip / diag", f"mean {rt['mean']:.1e}  max {rt['max']:.1e}"))
+    folded = s.get("parts_folded", [])
+    rows.append(("parts that fold", ", ".join(f"{p['shape_id']}[{p['part']}]" for p in folded[:5])
+                 + (f" and {len(folded) - 5} more" if len(folded) > 5 else "") if folded else 0))  # fmt: skip
     rows += [(f"time: {k}", f"{v:.1f} s") for k, v in s["stage_seconds"].items()]
     rows += [("time: write shards", f"{s['write_seconds']:.1f} s"), ("wall time", f"{s['wall_seconds']:.1f} s")]
     width = max(len(k) for k, _ in rows)
@@ -96,7 +114,7 @@ def _print_summary(s, out_dir):
         click.echo(f"  {key:<{width}}  {value}")
 
 
-@main.command()
+@click.command()
 @click.option("--out", "out_dir", default="demo", show_default=True, type=click.Path(file_okay=False),
               help="Folder for everything the demo makes.")
 @click.option("--workers", type=int, default=2, show_default=True, help="Processes for SynChair and preprocessing.")
@@ -122,3 +140,12 @@ def demo(out_dir, workers, quiet):
         raise click.ClickException(str(exc)) from None
     except OSError as exc:
         raise click.ClickException(f"{exc.filename or out_dir}: cannot write ({exc.strerror})") from None
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def main():
+    """pipelines: the staged preprocessing (the same commands as `acapkit preprocess|demo`)."""
+
+
+main.add_command(preprocess_command)
+main.add_command(demo)

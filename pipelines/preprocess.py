@@ -243,6 +243,14 @@ def _record(cache_root, outcome, synchair_entry):
     )
 
 
+def _round_trip(registered):
+    """Mean and worst ACAP round trip (decode of the encoded registration, over the
+    diagonal) over the registered parts that report it."""
+    mean = [r["acap_roundtrip_mean"] for r in registered if r.get("acap_roundtrip_mean") is not None]
+    worst = [r["acap_roundtrip_max"] for r in registered if r.get("acap_roundtrip_max") is not None]
+    return {"mean": float(np.mean(mean)), "max": float(np.max(worst))} if mean and worst else {}
+
+
 def _summary(outcomes, rejections, wall, write_seconds):
     reasons = Counter(r["check"] for r in rejections)
     shapes_rejected = Counter(o["rejections"][0]["check"] for o in outcomes if o["status"] != "ok")
@@ -266,6 +274,11 @@ def _summary(outcomes, rejections, wall, write_seconds):
             f"p{q}": float(np.percentile(chamfer, q)) for q in (50, 90, 99, 100)
         } if len(chamfer) else {},
         "inverted_triangles": int(sum(r.get("inverted_triangles") or 0 for o in outcomes for r in o["registration"])),
+        "registration_roundtrip": _round_trip(registered),
+        "parts_folded": [
+            {"shape_id": o["shape_id"], "part": k, "inverted_triangles": r.get("inverted_triangles"), "min_det": r.get("min_det")}
+            for o in outcomes for k, r in enumerate(o["registration"]) if r.get("folded")
+        ],  # fmt: skip
         "stage_seconds": stage_seconds,
         "write_seconds": round(write_seconds, 3),
         "wall_seconds": round(wall, 3),

@@ -165,6 +165,7 @@ def register_leaf(mesh, params, cache, source="part"):
             "hausdorff": 0.0,
             "inverted_triangles": registration.count_inverted(vertices),
         }
+        report["folded"] = report["inverted_triangles"] > 0
         return np.asarray(vertices, dtype=np.float64), report
     options = registration.Options(**params.registration)
     key = content_key(
@@ -190,7 +191,9 @@ def register_leaf(mesh, params, cache, source="part"):
 
 
 def _summary(report):
-    return {k: report.get(k) for k in ("method", "chamfer_mean", "hausdorff", "inverted_triangles")}
+    keys = ("method", "chamfer_mean", "hausdorff", "inverted_triangles", "min_det", "folded",
+            "acap_roundtrip_mean", "acap_roundtrip_max")  # fmt: skip
+    return {k: report.get(k) for k in keys}
 
 
 def _rejected(shape_id, key, check, node, reason, timings):

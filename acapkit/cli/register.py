@@ -30,8 +30,10 @@ def register(meshes, output, report_path, seed, repair, quiet):
     are sampled, so the time stays about a second or two per part.
 
     Prints the quality: symmetric Chamfer distance (mean) and Hausdorff distance over
-    the part's bounding-box diagonal, inverted triangles and the smallest
-    deformation-gradient determinant.
+    the part's bounding-box diagonal, inverted triangles, the smallest
+    deformation-gradient determinant and the ACAP round trip (decode of the encoded
+    result against it, over the diagonal); a folded result gets a warning, and
+    ``"folded": true`` in the report.
     """
     source = ", ".join(meshes)
     try:
@@ -56,6 +58,10 @@ def register(meshes, output, report_path, seed, repair, quiet):
         r = result.report
         click.echo(
             f"{source}: chamfer {r['chamfer_mean']:.2e}  hausdorff {r['hausdorff']:.2e} (of the diagonal)  "
-            f"inverted {r['inverted_triangles']}  min det {r['min_det']:.3f}  {r['seconds']:.2f} s"
+            f"inverted {r['inverted_triangles']}  min det {r['min_det']:.3f}  "
+            f"ACAP round trip {r['acap_roundtrip_mean']:.1e} mean / {r['acap_roundtrip_max']:.1e} max  {r['seconds']:.2f} s"
         )
+        if r["folded"]:
+            click.echo(f"{source}: warning: the registration folds ({r['inverted_triangles']} inverted triangles, "
+                       f"min det {r['min_det']:.3f}); its ACAP features there are reflections", err=True)  # fmt: skip
         click.echo(f"wrote {output}" + (f" and {report_path}" if report_path else ""))

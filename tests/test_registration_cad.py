@@ -1,0 +1,116 @@
+"""Registration on CAD-like low-poly parts and flat parts: folds, accuracy, ACAP round trip."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from acapkit import meshio, obb, procedural, registration, rotations
+from acapkit.cli import main
+from acapkit.template import get_template
+
+T = get_template()
+FAST = registration.Options(report_samples=4000)
+
+
+@pytest.mark.parametrize("name", ["CAD seat slab", "CAD tapered leg", "CAD bent leg", "CAD slab soup", "CAD leg soup"])
+def test_cad_parts_register_without_folds_and_round_trip(name):
+    v, f = procedural.CAD_PARTS[name]()
+    r = registration.register(v, f, FAST).report
+    assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and not r["folded"], r
+    assert r["chamfer_mean"] < 3e-4 and r["hausdorff"] < 1e-2
+    assert r["acap_roundtrip_mean"] < 5e-4 and r["acap_roundtrip_max"] < 5e-3
+
+
+@pytest.mark.xfail(strict=True, reason="the sharp L-corner (20 faces) still folds: docs/registration.md")
+def test_sharp_l_corner_registers_without_folds():
+    v, f = procedural.cad_l_corner()
+    assert registration.register(v, f, FAST).report["inverted_triangles"] == 0
+
+
+def test_cad_builders_make_closed_low_poly_meshes():
+    import trimesh
+
+    for name, build in procedural.CAD_PARTS.items():
+        v, f = build()
+        m = trimesh.Trimesh(v, f)  # merges a soup's copies
+        assert m.is_watertight and m.volume > 0, name
+        assert len(f) <= 1000, name
+    v, f = procedural.cad_leg()
+    edge = np.linalg.norm(v[f[:, 1]] - v[f[:, 0]], axis=1)
+    assert edge.max() / edge.min() > 10  # long thin triangles, as CAD exports
+
+
+def test_fold_free_step_never_folds_more_than_it_starts_with(rng):
+    level = registration._level(15)
+    x = level.vertices * [1.0, 0.3, 0.6]
+    proposal = 1.1 * x  # a step that folds nothing, except on a patch shaken hard
+    patch = np.linalg.norm(level.vertices - level.vertices[0], axis=1) < 0.1
+    proposal[patch] += rng.normal(scale=0.05, size=(patch.sum(), 3))
+    assert registration._folded_faces(level, proposal).sum() > 10
+    y = registration._fold_free_step(level, x, proposal)
+    assert not registration._folded_faces(level, y).any()
+    far = np.linalg.norm(level.vertices - level.vertices[0], axis=1) > 0.3
+    assert np.array_equal(y[far], proposal[far])  # where nothing folds, the step is taken
+
+
+def test_flat_square_box_is_the_minimum_rectangle_at_any_orientation(rng):
+    flat = T.vertices.copy()
+    flat[:, 2] = 0.0  # the template squashed to a 0.5 x 0.5 square
+    for k in range(24):
+        w = 0.25 + 0.05 * k
+        R = rotations.exp_so3(rng.normal(size=3))
+        box = obb.fit_obb(flat * [1.0, w, 1.0] @ R.T)
+        assert np.allclose(np.sort(box.size)[1:], np.sort([0.5, 0.5 * w]), atol=1e-9), k
+        assert np.isclose(box.size.min(), obb.MIN_RELATIVE_SIZE * box.size.max())
+        assert np.isclose(abs(box.rotation[:, np.argmin(box.size)] @ R[:, 2]), 1.0)
+
+
+@pytest.mark.parametrize("shape", ["squashed template", "rectangle"])
+def test_flat_parts_register_onto_their_box_without_folds(shape):
+    if shape == "rectangle":
+        v, f = np.array([[0, 0, 0], [0.5, 0, 0], [0.5, 0.3, 0], [0, 0.3, 0.0]]), np.array([[0, 1, 2], [0, 2, 3]])
+    else:
+        v, f = T.vertices * [1.0, 1.0, 0.0], T.faces
+    result = registration.register(v, f, FAST)
+    r = result.report
+    assert r["flat"] and r["start"] == "box"
+    assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and r["acap_roundtrip_max"] < 5e-3
+    # the template lies on both sides of the sheet, half the registration box's thickness away
+    half = 0.5 * result.box.size.min() / r["diagonal"]
+    assert abs(r["chamfer_mean"] - half) < 0.2 * half and r["hausdorff"] < 2 * half
+
+
+def test_round_trip_is_exact_for_a_similarity_and_large_for_a_fold():
+    R = rotations.exp_so3(np.array([0.3, -0.2, 0.5]))
+    similar = 2.0 * T.vertices @ R.T + 1.0
+    assert registration.acap_round_trip(similar).max() < 1e-9
+    folded = T.vertices.copy()
+    top = T.vertices[:, 1] > 0.2499
+    folded[top, 1] -= 0.45
+    assert registration.acap_round_trip(folded).max() > 1e-2
+
+
+def test_cli_register_warns_about_a_fold_and_reports_the_round_trip(tmp_path):
+    v, f = procedural.cad_l_corner()
+    part, out, report = tmp_path / "l.obj", tmp_path / "reg.obj", tmp_path / "r.json"
+    meshio.save_obj(part, v, f)
+    result = CliRunner().invoke(main, ["register", str(part), "-o", str(out), "--report", str(report)])
+    assert result.exit_code == 0, result.output
+    assert "ACAP round trip" in result.output and "warning: the registration folds" in result.output
+    data = json.loads(report.read_text())
+    assert data["folded"] is True and data["acap_roundtrip_max"] > data["acap_roundtrip_mean"] > 0
+
+
+def test_preprocess_summary_flags_folded_parts_and_the_round_trip():
+    from pipelines.preprocess import _summary
+
+    good = {"method": "registration", "chamfer_mean": 1e-4, "inverted_triangles": 0, "folded": False,
+            "acap_roundtrip_mean": 1e-4, "acap_roundtrip_max": 1e-3}  # fmt: skip
+    bad = dict(good, inverted_triangles=7, min_det=-0.2, folded=True, acap_roundtrip_max=4e-3)
+    outcomes = [{"shape_id": "a", "status": "ok", "registration": [good, bad], "parts": 2, "timings": {}},
+                {"shape_id": "b", "status": "ok", "registration": [good], "parts": 1, "timings": {}}]  # fmt: skip
+    s = _summary(outcomes, [], 1.0, 0.1)
+    assert s["parts_folded"] == [{"shape_id": "a", "part": 1, "inverted_triangles": 7, "min_det": -0.2}]
+    assert s["registration_roundtrip"] == {"mean": pytest.approx(1e-4), "max": 4e-3}
