@@ -1,14 +1,16 @@
 """The optional extras and the CLI's shared pieces: view, repair, progress, TensorBoard."""
 
+import importlib.util
 import io
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 import acapkit
-import acapkit.extras
 from acapkit import procedural
 from acapkit.cli import main
 from acapkit.cli.progress import Progress
@@ -45,15 +47,15 @@ def test_view_png_of_a_mesh_and_of_a_shard_shape(tmp_path, synchair_shards):
     assert result.exit_code == 1 and "needs a SHAPE_ID" in result.output
 
 
-def test_view_window_without_open3d_or_display_is_one_line(tmp_path, monkeypatch):
+def test_view_window_without_open3d_or_display_is_one_line(tmp_path):
     t = acapkit.template()
     acapkit.save_mesh(str(tmp_path / "part.obj"), t.vertices, t.faces)
-    monkeypatch.delenv("DISPLAY", raising=False)
-    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    result = CliRunner().invoke(main, ["view", str(tmp_path / "part.obj")])
-    assert result.exit_code == 1
-    lines = result.output.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("Error: ")
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    result = subprocess.run([sys.executable, "-m", "acapkit", "view", str(tmp_path / "part.obj")], capture_output=True,
+                            text=True, env=env)  # fmt: skip
+    assert result.returncode == 1
+    lines = (result.stdout + result.stderr).strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: "), lines
     assert "acapkit[viz]" in lines[0] or "libusb-1.0-0" in lines[0] or "no display" in lines[0]
 
 
@@ -62,31 +64,59 @@ def _soup(vertices, faces):
     return vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
 
 
+REPAIR_CHECK = r"""
+import numpy as np
+from acapkit import procedural
+from acapkit.repair import repair
+
+def soup(vertices, faces):
+    return vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
+
+def edges(v, f):
+    return np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2)
+
+s = soup(*procedural.cylinder())
+vertices, faces = repair(*s)
+directed = np.sort(np.stack([faces, np.roll(faces, 1, axis=1)], axis=2).reshape(-1, 2), axis=1)
+_, counts = np.unique(directed, axis=0, return_counts=True)
+assert (counts == 2).all()  # the soup is welded into a closed surface again
+assert edges(vertices, faces).max() < 0.3 * edges(*s).max()  # the cylinder's 0.6-long slivers are split
+diagonal = np.linalg.norm(np.ptp(s[0], axis=0))
+assert np.abs(np.ptp(vertices, axis=0) - np.ptp(s[0], axis=0)).max() < 0.02 * diagonal
+print("repair ok")
+"""
+
+
+def _needs(module, extra):
+    if importlib.util.find_spec(module) is None:
+        pytest.skip(f"the [{extra}] extra ({module}) is not installed")
+
+
+def _python(*args):
+    """A fresh interpreter: pymeshlab and open3d bring their own native runtimes, kept out of the test process."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, timeout=300)
+
+
 def test_repair_welds_and_remeshes_a_soup():
-    pytest.importorskip("pymeshlab", reason="the [remesh] extra (pymeshlab) is not installed")
-    from acapkit.repair import repair
-
-    soup = _soup(*procedural.cylinder())
-    vertices, faces = repair(*soup)
-    def edges(v, f):
-        return np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2)
-
-    diagonal = np.linalg.norm(np.ptp(soup[0], axis=0))
-    directed = np.sort(np.stack([faces, np.roll(faces, 1, axis=1)], axis=2).reshape(-1, 2), axis=1)
-    _, counts = np.unique(directed, axis=0, return_counts=True)
-    assert (counts == 2).all()  # the soup is welded into a closed surface again
-    assert edges(vertices, faces).max() < 0.3 * edges(*soup).max()  # the cylinder's 0.6-long slivers are split
-    assert np.abs(np.ptp(vertices, axis=0) - np.ptp(soup[0], axis=0)).max() < 0.02 * diagonal
+    _needs("pymeshlab", "remesh")
+    result = _python("-c", REPAIR_CHECK)
+    assert result.returncode == 0 and "repair ok" in result.stdout, result.stderr[-2000:]
 
 
-def test_register_and_preprocess_take_repair(tmp_path):
-    pytest.importorskip("pymeshlab", reason="the [remesh] extra (pymeshlab) is not installed")
+def _soup(vertices, faces):
+    """Every triangle with its own three corners, as PartNet's OBJs often are."""
+    return vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
+
+
+def test_register_takes_repair(tmp_path):
+    _needs("pymeshlab", "remesh")
     v, f = _soup(*procedural.capsule())
     acapkit.save_mesh(str(tmp_path / "soup.obj"), v, f)
-    result = CliRunner().invoke(main, ["register", str(tmp_path / "soup.obj"), "--repair", "-o",
-                                       str(tmp_path / "reg.obj")])  # fmt: skip
-    assert result.exit_code == 0, result.output
-    assert acapkit.load_mesh(str(tmp_path / "reg.obj"))[0].shape == (5402, 3)
+    out = str(tmp_path / "reg.obj")
+    result = _python("-m", "acapkit", "register", str(tmp_path / "soup.obj"), "--repair", "-o", out)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert acapkit.load_mesh(out)[0].shape == (5402, 3)
 
 
 def test_repair_without_pymeshlab_names_the_extra(tmp_path, monkeypatch):
@@ -131,18 +161,46 @@ def test_training_writes_tensorboard_events(synchair_shards, tmp_path):
     assert os.path.exists(tmp_path / "run" / "metrics.jsonl")
 
 
-def test_view_builds_open3d_meshes_for_the_window(monkeypatch):
-    try:
-        o3d = acapkit.extras.require("open3d", "viz", "acapkit view")
-    except acapkit.MissingExtra as exc:
-        pytest.skip(str(exc))
-    from acapkit.view import show
+VIEW_CHECK = r"""
+import os
+import numpy as np
+import acapkit
+from acapkit.extras import require
+try:
+    o3d = require("open3d", "viz", "acapkit view")
+except acapkit.MissingExtra as exc:
+    print("SKIP", exc)
+    raise SystemExit(0)
+from acapkit.view import show
+shown = []
+o3d.visualization.draw_geometries = lambda geometries, **kw: shown.append((geometries, kw))
+os.environ["DISPLAY"] = ":0"
+t = acapkit.template()
+show([(t.vertices, t.faces), (t.vertices + 1, t.faces)], [[1, 0, 0], [0, 1, 0]], title="two boxes")
+(geometries, options), = shown
+assert [len(g.vertices) for g in geometries] == [5402, 5402] and options["window_name"] == "two boxes"
+assert np.allclose(np.asarray(geometries[1].vertex_colors)[0], [0, 1, 0]) and geometries[0].has_vertex_normals()
+print("view ok")
+"""
 
-    shown = []
-    monkeypatch.setattr(o3d.visualization, "draw_geometries", lambda geometries, **kw: shown.append((geometries, kw)))
-    monkeypatch.setenv("DISPLAY", ":0")
-    t = acapkit.template()
-    show([(t.vertices, t.faces), (t.vertices + 1, t.faces)], [[1, 0, 0], [0, 1, 0]], title="two boxes")
-    (geometries, options), = shown
-    assert [len(g.vertices) for g in geometries] == [5402, 5402] and options["window_name"] == "two boxes"
-    assert np.allclose(np.asarray(geometries[1].vertex_colors)[0], [0, 1, 0]) and geometries[0].has_vertex_normals()
+
+def test_view_builds_open3d_meshes_for_the_window():
+    _needs("open3d", "viz")
+    result = _python("-c", VIEW_CHECK)
+    assert result.returncode == 0, result.stderr[-2000:]
+    if result.stdout.startswith("SKIP"):
+        pytest.skip(result.stdout.strip()[5:])
+    assert "view ok" in result.stdout
+
+
+def test_preprocess_takes_repair(tmp_path):
+    _needs("pymeshlab", "remesh")
+    from partnet_shapes import write_chair
+
+    write_chair(str(tmp_path / "in" / "chair"))
+    result = _python("-m", "acapkit", "preprocess", str(tmp_path / "in"), "--out", str(tmp_path / "s"), "--repair",
+                     "--workers", "1", "-q")  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    ds = acapkit.open_shards(str(tmp_path / "s"))
+    assert len(ds) == 1 and ds.get(ds.ids[0]).n_parts == 6  # its six leaves
+    assert ds.manifest["stage_params"]["repair"] is True  # and it is part of the cache keys
