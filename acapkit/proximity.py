@@ -9,7 +9,7 @@
 - :func:`points_to_mesh_distance_reference`: the pure-numpy search that came before
   libigl (a KD-tree over triangle centroids keeps only triangles that can be the
   closest), kept as the tests' oracle. libigl gives the same distances to 1e-16 and is
-  8-40x faster (benchmarks/bench_proximity.py), most on long thin CAD triangles.
+  5-68x faster (benchmarks/bench_proximity.py), most on long thin CAD triangles.
 """
 
 import numpy as np

@@ -1,9 +1,13 @@
-"""Registration figures on procedural parts, beside trimesh's nricp_amberg.
+"""Registration figures on procedural parts, beside trimesh's nricp_amberg, then on
+CAD-like low-poly parts and flat parts.
 
-Run: python benchmarks/bench_registration.py [--skip-baseline]
+Run: python benchmarks/bench_registration.py [--skip-baseline] [--only smooth|cad|flat]
 Both methods start from the template placed in the part's OBB and are scored by the
 same quality report (symmetric Chamfer mean distance and Hausdorff on 10k samples per
-side, over the bounding-box diagonal; inverted triangles). Single thread.
+side, over the bounding-box diagonal; inverted triangles). Single thread. For the CAD
+and flat parts: CPU seconds of this process (the figure to read on a shared machine),
+folds, min det, Chamfer, Hausdorff and the ACAP round trip (decode of the encoded
+registration against it, mean and max over the diagonal).
 """
 
 import os
@@ -32,20 +36,65 @@ def amberg(vertices, faces):
     return np.asarray(result), time.perf_counter() - start, box
 
 
+def flat_parts():
+    """Zero-thickness parts: the template squashed flat, a two-triangle rectangle, a disc."""
+    t = get_template()
+    a = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+    disc_v = np.vstack([[0.0, 0.0, 0.0], np.column_stack([0.2 * np.cos(a), 0.2 * np.sin(a), 0.0 * a])])
+    disc_f = np.array([[0, i + 1, (i + 1) % 64 + 1] for i in range(64)])
+    return {
+        "squashed template": lambda: (t.vertices * [1.0, 1.0, 0.0], t.faces),
+        "flat rectangle": lambda: (np.array([[0, 0, 0], [0.5, 0, 0], [0.5, 0.3, 0], [0, 0.3, 0.0]]),
+                                   np.array([[0, 1, 2], [0, 2, 3]])),  # fmt: skip
+        "flat disc": lambda: (disc_v, disc_f),
+    }
+
+
+def cad_table(parts):
+    print(f"{'part':18s} {'faces':>5s} {'cpu s':>6s} {'start':>5s} {'inv':>4s} {'min det':>8s} {'chamfer':>9s} "
+          f"{'hausdorff':>9s} {'rt mean':>8s} {'rt max':>8s}")  # fmt: skip
+    for name, build in parts.items():
+        v, f = build()
+        cpu = time.process_time()
+        r = registration.register(v, f).report
+        cpu = time.process_time() - cpu
+        print(f"{name:18s} {len(f):5d} {cpu:6.2f} {r['start']:>5s} {r['inverted_triangles']:4d} {r['min_det']:8.1e} "
+              f"{r['chamfer_mean']:9.2e} {r['hausdorff']:9.2e} {r['acap_roundtrip_mean']:8.1e} "
+              f"{r['acap_roundtrip_max']:8.1e}", flush=True)  # fmt: skip
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-baseline", action="store_true", help="only our registration")
+    parser.add_argument("--only", choices=("smooth", "cad", "flat"), help="one part set")
     args = parser.parse_args()
     registration.register(*procedural.cylinder())  # build the template caches once
-    header = f"{'part':14s} {'ours s':>7s} {'chamfer':>9s} {'hausdorff':>9s} {'inv':>4s} {'min det':>8s}"
+    if args.only in (None, "cad"):
+        print("== CAD-like low-poly parts (acapkit.procedural.CAD_PARTS)")
+        cad_table(procedural.CAD_PARTS)
+    if args.only in (None, "flat"):
+        print("== flat parts (zero thickness)")
+        cad_table(flat_parts())
+    if args.only not in (None, "smooth"):
+        return
+    print("== procedural parts")
+    if not args.skip_baseline:
+        try:
+            import rtree  # noqa: F401  (trimesh's closest points, inside nricp_amberg)
+        except ImportError:
+            print("  (baseline skipped: trimesh's nricp_amberg needs rtree: pip install rtree)")
+            args.skip_baseline = True
+    header = f"{'part':14s} {'ours s':>7s} {'cpu s':>6s} {'chamfer':>9s} {'hausdorff':>9s} {'inv':>4s} {'min det':>8s}"
     if not args.skip_baseline:
         header += f" | {'amberg s':>8s} {'chamfer':>9s} {'inv':>5s} | {'time x':>6s} {'error x':>7s}"
     print(header)
     for name, build in procedural.PARTS.items():
         v, f = build()
+        cpu = time.process_time()
         ours = registration.register(v, f)
+        cpu = time.process_time() - cpu
         r = ours.report
-        line = (f"{name:14s} {r['seconds']:7.2f} {r['chamfer_mean']:9.2e} {r['hausdorff']:9.2e} "
+        line = (f"{name:14s} {r['seconds']:7.2f} {cpu:6.2f} {r['chamfer_mean']:9.2e} {r['hausdorff']:9.2e} "
                 f"{r['inverted_triangles']:4d} {r['min_det']:8.3f}")  # fmt: skip
         if not args.skip_baseline:
             base_v, seconds, box = amberg(v, f)
