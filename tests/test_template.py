@@ -45,3 +45,13 @@ def test_small_box_mesh_counts():
     v, f = box_mesh(segments=2, half_extent=1.0)
     assert len(v) == 6 * 4 + 2 and len(f) == 12 * 4
     assert np.isclose(topology.face_areas(v, f).sum(), 24.0)
+
+
+def test_template_shares_the_one_acap_factorisation():
+    """acap.py builds the box's reference from acapkit.cube; the template's is that same object."""
+    from acapkit import acap, cube
+
+    t = get_template()
+    assert t.acap is acap.as_reference(None) is acap.as_reference(t)
+    assert acap.reference_for(*cube.box_mesh()) is t.acap
+    assert box_mesh is cube.box_mesh
