@@ -64,12 +64,19 @@ def info(device, quiet):
               help="Total optimiser steps (a resumed run stops here too).")
 @click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1),
               help="Shapes per step (over all processes).")
-@click.option("--lr", default=1e-3, show_default=True, help="Adam learning rate; x0.9 every 100 steps.")
+@click.option("--lr", default=1e-3, show_default=True, help="Adam learning rate at the start.")
+@click.option("--lr-decay-epochs", default=5.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Multiply the learning rate by 0.9 every this many epochs (at least every 100 steps), "
+                   "down to 1e-5.")
+@click.option("--weight-decay", default=1e-5, show_default=True, type=click.FloatRange(min=0),
+              help="Adam's L2 weight decay (the authors').")
 @click.option("--seed", default=0, show_default=True, help="Seeds the weights, the batches and the noise.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:1 ...")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last checkpoint.")
 @click.option("--no-cycle", is_flag=True, help="Ablation: no cycled disentanglement.")
 @click.option("--no-edges", is_flag=True, help="Ablation: no relations (no message passing, no edge terms).")
+@click.option("--part-vae-first", default=0, show_default=True, type=click.IntRange(min=0),
+              help="Cascaded training: this many steps of the part VAE alone before the whole model.")
 @click.option("--vertex-parts", default=16, show_default=True,
               help="Leaves per batch whose decoded vertices enter the vertex loss.")
 @click.option("--checkpoint-every", default=100, show_default=True, type=click.IntRange(min=1),
@@ -79,8 +86,8 @@ def info(device, quiet):
 @click.option("--time-limit", default=0.0, help="Stop (with a checkpoint) after this many minutes; 0: no limit.")
 @click.option("--threads", default=0, help="Torch CPU threads (0: torch's default, all cores).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress and no summary.")
-def train(shards, out, steps, batch_size, lr, seed, device, resume, no_cycle, no_edges, vertex_parts,
-          checkpoint_every, eval_every, time_limit, threads, quiet):
+def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, seed, device, resume, no_cycle, no_edges,
+          part_vae_first, vertex_parts, checkpoint_every, eval_every, time_limit, threads, quiet):
     """Train DSG-Net on the train split of SHARDS (from `acapkit preprocess`).
 
     Writes into OUT a checkpoint (every --checkpoint-every steps and at the end),
@@ -100,7 +107,8 @@ def train(shards, out, steps, batch_size, lr, seed, device, resume, no_cycle, no
 
     if threads:
         torch.set_num_threads(threads)
-    options = Options(steps=steps, batch_size=batch_size, lr=lr, seed=seed, device=device,
+    options = Options(steps=steps, batch_size=batch_size, lr=lr, lr_decay_epochs=lr_decay_epochs,
+                      weight_decay=weight_decay, part_vae_first=part_vae_first, seed=seed, device=device,
                       vertex_parts=vertex_parts, checkpoint_every=checkpoint_every, eval_every=eval_every,
                       time_limit=60.0 * time_limit)
     config = Config(cycle=not no_cycle, edges=not no_edges)

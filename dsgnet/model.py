@@ -57,10 +57,14 @@ from dsgnet.modules import (
 LOSS_WEIGHTS = {
     "box": 20.0, "exists": 1.0, "label": 0.1, "leaf": 1.0, "edges": 1.0, "sym": 1.0, "adj": 1.0,
     "geometry": 100.0, "vertex": 100.0, "kl_s": 0.001, "kl_g": 0.001, "cycle_code": 1.0, "cycle_recon": 1.0,
+    "part_recon": 100.0, "kl_p": 0.001,
 }  # fmt: skip
 
 #: The per-shape reconstruction terms (those a decode produces).
 RECON_TERMS = ("box", "exists", "label", "leaf", "edges", "sym", "adj", "geometry", "vertex")
+
+#: The conditional part VAE's own terms (the paper's Eq. 1), summed over a shape's parts.
+PART_TERMS = ("part_recon", "kl_p")
 
 
 @dataclass
@@ -76,6 +80,12 @@ class Config:
     iterations: int = 2
     edges: bool = True  # False: the paper's "without edges" ablation (no relations anywhere)
     cycle: bool = True  # False: the "without cycle disentanglement" ablation
+    part_vae: bool = True  # the part VAE's own reconstruction and KL terms (Eq. 1); False: the code only
+    latent_norm: bool = True  # batch-normalised code means (dsgnet.modules.LatentNorm)
+    # Scale of the gradient the geometry terms (through the part VAE's condition) and the
+    # box terms send into the structure features; see docs/dsgnet.md, "Why every tree came out the same".
+    structure_grad_geometry: float = 0.0
+    structure_grad_box: float = 1.0
     weights: dict = field(default_factory=lambda: dict(LOSS_WEIGHTS))
 
     def to_json(self):
@@ -99,14 +109,19 @@ class DSGNet(nn.Module):
     allowed : (n_labels, n_labels) bool   allowed[p, c]: label c may be a child of p
     config : Config
     feature_mean, feature_std : (9,) float  per-channel ACAP normalisation (from the training set)
+    leaf_kind : (n_labels,) bool or None  labels the semantics mark as leaves (decoding ends
+      their branch); default: the labels that may have no children
     """
 
-    def __init__(self, n_labels, allowed, config=None, feature_mean=None, feature_std=None):
+    def __init__(self, n_labels, allowed, config=None, feature_mean=None, feature_std=None, leaf_kind=None):
         super().__init__()
         self.config = c = config or Config()
         K = c.max_children
         self.n_labels = n_labels
         self.register_buffer("allowed", torch.as_tensor(np.asarray(allowed), dtype=torch.bool))
+        leaf_kind = ~np.asarray(allowed).any(axis=1) if leaf_kind is None else np.asarray(leaf_kind)
+        # not persistent: it follows from the vocabulary, which every checkpoint is loaded with
+        self.register_buffer("leaf_kind", torch.as_tensor(leaf_kind, dtype=torch.bool), persistent=False)
         mean = np.zeros(9) if feature_mean is None else np.asarray(feature_mean)
         std = np.ones(9) if feature_std is None else np.asarray(feature_std)
         self.register_buffer("feature_mean", torch.as_tensor(mean, dtype=torch.float32))
@@ -117,8 +132,9 @@ class DSGNet(nn.Module):
         self.geom_encoder = ChildEncoder(c.feat, c.hidden, 0, c.iterations, len(EDGE_TYPES))
         self.part_encoder = PartEncoder(pyramid, c.feat, c.feat, c.part_channels, c.part_hidden)
         self.part_decoder = PartDecoder(pyramid, c.feat, c.feat, c.part_channels, c.part_hidden)
-        self.struct_sampler = Sampler(c.feat, c.latent)
-        self.geom_sampler = Sampler(c.feat, c.latent)
+        self.part_sampler = Sampler(c.feat, c.feat)  # the part code is the leaf's geometry feature
+        self.struct_sampler = Sampler(c.feat, c.latent, normalize=c.latent_norm)
+        self.geom_sampler = Sampler(c.feat, c.latent, normalize=c.latent_norm)
         self.struct_root = nn.Linear(c.latent, c.feat)
         self.geom_root = nn.Linear(c.latent, c.feat)
         self.struct_decoder = ChildDecoder(c.feat, c.hidden, K, c.iterations, len(EDGE_TYPES), n_labels)
@@ -154,21 +170,31 @@ class DSGNet(nn.Module):
 
     # -- encoding ---------------------------------------------------------------------
 
-    def encode(self, batch, codes=None, features=None, centers=None, edges=None):
+    def encode_parts(self, batch, codes, features, centers):
+        """Enc_PG of every part in one call (a leaf's condition is its own leaf code, known up front).
+
+        Returns the condition ``(P, feat)`` and the encoder's output ``(P, feat)``, which
+        :attr:`part_sampler` turns into the part code.
+        """
+        cond = act(self.struct_leaf(codes[_part_nodes(batch)]))
+        return cond, self.part_encoder(features, centers, scale_grad(cond, self.config.structure_grad_geometry))
+
+    def encode(self, batch, codes=None, features=None, centers=None, edges=None, part_geometry=None):
         """Root features ``(B, feat), (B, feat)`` (structure, geometry) of a batch's trees.
 
         ``codes`` (N, n_labels + K), normalised vertex-major ``features`` (V, P, 9)
         (:meth:`part_features`), ``centers`` (P, 3) and ``edges`` (E, 3) replace the
-        batch's own (the cycle re-encodes decoded shapes).
+        batch's own (the cycle re-encodes decoded shapes); ``part_geometry`` (P, feat),
+        the leaves' geometry features (the part codes' means), if already made.
         """
         codes = self.label_codes(batch.label, batch.instance) if codes is None else codes
-        features = self.part_features(batch) if features is None else features
-        centers = batch.centers if centers is None else centers
         edges = batch.edges if edges is None else edges
         if not self.config.edges:
             edges = edges[:0]
-        # every part in one Enc_PG call: a leaf's condition is its own leaf code, known up front
-        part_geometry = self.part_encoder(features, centers, act(self.struct_leaf(codes[_part_nodes(batch)])))
+        if part_geometry is None:
+            features = self.part_features(batch) if features is None else features
+            centers = batch.centers if centers is None else centers
+            part_geometry = self.part_sampler.mu(self.encode_parts(batch, codes, features, centers)[1])
         s_next = g_next = None
         for d in reversed(range(batch.depth)):
             lo, hi = batch.levels[d]
@@ -209,7 +235,7 @@ class DSGNet(nn.Module):
 
         gt_points = box_points(batch.box)
         fs, fg = act(self.struct_root(z_s)), act(self.geom_root(z_g))
-        root_box = self.box_head(fg, fs)
+        root_box = self.box_of(fg, fs)
         add("box", point_chamfer(box_points(root_box), gt_points[batch.roots]), batch.shape[batch.roots])
         trace, leaf_inputs = [], []
         features = self.part_features(batch) if features is None else features
@@ -225,7 +251,7 @@ class DSGNet(nn.Module):
             parent_rows = lo + inner
             sd = self.struct_decoder(fs[inner], use_edges=self.config.edges)
             gd = self.geom_decoder(fg[inner], edges=sd["edge_list"])
-            pts = box_points(self.box_head(gd["children"], sd["children"]))  # (n, K, 26, 3)
+            pts = box_points(self.box_of(gd["children"], sd["children"]))  # (n, K, 26, 3)
             cost = point_chamfer(pts[cpos].detach(), gt_points[child][:, None])  # (nc, K)
             slot = match_children(cost, cpos)
             level = _level_losses(self, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi)
@@ -246,7 +272,11 @@ class DSGNet(nn.Module):
 
     def decode_leaf_geometry(self, geometry, structure):
         """Dec_PG: ``(n, feat), (n, feat) -> (V, n, 9)`` normalised vertex-major features, ``(n, 3)`` centres."""
-        return self.part_decoder(geometry, structure)
+        return self.part_decoder(geometry, scale_grad(structure, self.config.structure_grad_geometry))
+
+    def box_of(self, geometry, structure):
+        """The box head: ``(..., feat), (..., feat) -> (..., 12)``."""
+        return self.box_head(geometry, scale_grad(structure, self.config.structure_grad_box))
 
     # -- decoding without ground truth ---------------------------------------------------
 
@@ -255,10 +285,11 @@ class DSGNet(nn.Module):
         """Decode codes ``(B, latent)`` into new trees (inference: no teacher forcing).
 
         A slot is a child when its existence logit is positive; its label is the best
-        allowed one; it is a leaf when its leaf logit is positive, when it has no
-        existing children, or at ``max_depth``; once a shape has ``max_parts`` leaves, no
-        more children are added (an untrained model would grow trees without end). Leaves decode their ACAP feature and
-        centre with Dec_PG; relations are the positive relation logits among existing
+        allowed one; it is a leaf when its label is a leaf kind of the semantics, when
+        its leaf logit is positive, when it has no existing children, or at
+        ``max_depth``; once a shape has ``max_parts`` leaves, no more children are added
+        (an untrained model would grow trees without end). Leaves decode their ACAP
+        feature and centre with Dec_PG; relations are the positive relation logits among existing
         siblings.
 
         Returns
@@ -279,7 +310,7 @@ class DSGNet(nn.Module):
 
     def _decode_node(self, fs, fg, label, depth, limits, parts, leaf=False):
         max_depth, max_parts = limits
-        node = {"label": int(label), "box": self.box_head(fg, fs)[0].cpu().numpy(), "children": [], "edges": [],
+        node = {"label": int(label), "box": self.box_of(fg, fs)[0].cpu().numpy(), "children": [], "edges": [],
                 "part": None}  # fmt: skip
         if not leaf and depth < max_depth and len(parts) < max_parts:
             sd = self.struct_decoder(fs, use_edges=self.config.edges)
@@ -289,7 +320,7 @@ class DSGNet(nn.Module):
             for k in alive:
                 if len(parts) >= max_parts:  # the remaining slots are dropped
                     break
-                is_leaf = bool(sd["leaf"][0, k] > 0) or depth + 1 >= max_depth
+                is_leaf = bool(self.leaf_kind[labels[k]] or sd["leaf"][0, k] > 0) or depth + 1 >= max_depth
                 node["children"].append(self._decode_node(sd["children"][:, k], gd["children"][:, k], int(labels[k]),
                                                           depth + 1, limits, parts, is_leaf))  # fmt: skip
             alive = alive[: len(node["children"])]
@@ -308,7 +339,7 @@ class DSGNet(nn.Module):
     def encode_means(self, batch):
         """The codes' means ``(B, latent), (B, latent)`` (structure, geometry) of a batch's shapes."""
         s_root, g_root = self.encode(batch)
-        return self.struct_sampler.mu(s_root), self.geom_sampler.mu(g_root)
+        return self.struct_sampler.mean(s_root), self.geom_sampler.mean(g_root)
 
     # -- the cycle ---------------------------------------------------------------------
 
@@ -352,7 +383,7 @@ class DSGNet(nn.Module):
 
     # -- the loss ----------------------------------------------------------------------
 
-    def forward(self, batch, pair_batch=None, noise=None):
+    def forward(self, batch, pair_batch=None, noise=None, part_noise=None, parts_only=False):
         """Per-shape loss terms and the weighted total.
 
         Parameters
@@ -365,6 +396,10 @@ class DSGNet(nn.Module):
           Standard normal samples for ``z_s`` and ``z_g``; None decodes the means. The
           trainer draws them per shape and step, so they do not depend on how a batch
           is split over processes.
+        part_noise : (P, feat) float or None
+          The same for the part codes (the batch's parts in order).
+        parts_only : bool
+          Only the part VAE's terms (the first stage of cascaded training).
 
         Returns
         -------
@@ -373,17 +408,33 @@ class DSGNet(nn.Module):
         """
         w = self.config.weights
         features = self.part_features(batch)
-        s_root, g_root = self.encode(batch, features=features)
-        z_s, mu_s, logvar_s = self.struct_sampler(s_root, None if noise is None else noise[:, 0])
-        z_g, mu_g, logvar_g = self.geom_sampler(g_root, None if noise is None else noise[:, 1])
-        terms, trace = self.decode(batch, z_s, z_g, features)
-        terms["kl_s"] = kl_divergence(mu_s, logvar_s)
-        terms["kl_g"] = kl_divergence(mu_g, logvar_g)
-        if self.config.cycle and pair_batch is not None and batch.n_shapes > 1:
-            terms.update(self.cycle_terms(batch, pair_batch, trace, z_s, z_g, mu_s, mu_g))
+        codes = self.label_codes(batch.label, batch.instance)
+        cond, h = self.encode_parts(batch, codes, features, batch.centers)
+        z_p, mu_p, logvar_p = self.part_sampler(h, part_noise)
+        terms = self.part_terms(batch, features, cond, z_p, mu_p, logvar_p) if self.config.part_vae or parts_only \
+            else {}  # fmt: skip
+        if not parts_only:
+            s_root, g_root = self.encode(batch, codes=codes, part_geometry=mu_p)
+            z_s, mu_s, logvar_s = self.struct_sampler(s_root, None if noise is None else noise[:, 0])
+            z_g, mu_g, logvar_g = self.geom_sampler(g_root, None if noise is None else noise[:, 1])
+            recon, trace = self.decode(batch, z_s, z_g, features)
+            terms.update(recon)
+            terms["kl_s"] = kl_divergence(mu_s, logvar_s)
+            terms["kl_g"] = kl_divergence(mu_g, logvar_g)
+            if self.config.cycle and pair_batch is not None and batch.n_shapes > 1:
+                terms.update(self.cycle_terms(batch, pair_batch, trace, z_s, z_g, mu_s, mu_g))
         means = {name: value.mean() for name, value in terms.items()}
         loss = sum(w[name] * value for name, value in means.items())
         return {"loss": loss, "terms": means, "shape_terms": {k: v.detach() for k, v in terms.items()}}
+
+    def part_terms(self, batch, features, cond, z_p, mu_p, logvar_p):
+        """The part VAE's own terms (Eq. 1), per shape ``(B,)``: each part decoded from its
+        own code, and the codes' KL."""
+        X, c = self.decode_leaf_geometry(z_p, cond)
+        shapes = batch.shape[_part_nodes(batch)]
+        per_part = {"part_recon": part_squared_error(X, features) + (c - batch.centers).pow(2).sum(-1),
+                    "kl_p": kl_divergence(mu_p, logvar_p)}  # fmt: skip
+        return {k: z_p.new_zeros(batch.n_shapes).index_add(0, shapes, v) for k, v in per_part.items()}
 
     def cycle_terms(self, batch, pair_batch, trace, z_s, z_g, mu_s, mu_g):
         """The Cycled Disentanglement terms ``cycle_code`` and ``cycle_recon``, per shape ``(B,)``."""
@@ -392,7 +443,8 @@ class DSGNet(nn.Module):
         X_c, c_c = self.decode_geometry_along(batch, trace, z_g[perm])
         codes_c, edges_c = self.traced_structure(batch, trace)
         s_root, g_root = self.encode(batch, codes=codes_c, features=X_c, centers=c_c, edges=edges_c)
-        s_c, g_c = self.struct_sampler.mu(s_root), self.geom_sampler.mu(g_root)
+        s_c = self.struct_sampler.mean(s_root, reuse_batch_stats=True)
+        g_c = self.geom_sampler.mean(g_root, reuse_batch_stats=True)
         code = (s_c - mu_s.detach()).pow(2).sum(-1) + (g_c - mu_g[perm].detach()).pow(2).sum(-1)
         pair_terms, _ = self.decode(pair_batch, torch.cat([s_c, z_s[perm]]), torch.cat([z_g, g_c]))
         w = self.config.weights
@@ -401,6 +453,13 @@ class DSGNet(nn.Module):
 
 
 # -- helpers shared with the reference path -------------------------------------------------
+
+
+def scale_grad(x, scale):
+    """``x`` in the forward pass; its gradient times ``scale`` in the backward pass."""
+    if scale == 1.0:
+        return x
+    return x.detach() if scale == 0.0 else x * scale + x.detach() * (1.0 - scale)
 
 
 def _pick(x, parent, slot):

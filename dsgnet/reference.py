@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from dsgnet.model import RECON_TERMS, _masked_labels, match_children
+from dsgnet.model import RECON_TERMS, _masked_labels, match_children, scale_grad
 from dsgnet.modules import act, box_points, kl_divergence, point_chamfer
 
 
@@ -53,7 +53,9 @@ def encode_shape(model, shape):
         s = act(model.struct_leaf(codes[i : i + 1]))
         if shape.item.leaf[i]:
             p = shape.item.part[i]
-            return s, model.part_encoder(features[p][:, None], shape.centers[p : p + 1], s)
+            h = model.part_encoder(features[p][:, None], shape.centers[p : p + 1],
+                                   scale_grad(s, model.config.structure_grad_geometry))
+            return s, model.part_sampler.mu(h)
         kids = [visit(k) for k in shape.children[i]]
         S, G = torch.cat([k[0] for k in kids]), torch.cat([k[1] for k in kids])
         edges, _ = shape.sibling_edges(i)
@@ -70,7 +72,7 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
     terms = defaultdict(lambda: z_s.new_zeros(()))
     gt_points = box_points(shape.box)
     fs, fg = act(model.struct_root(z_s)), act(model.geom_root(z_g))
-    terms["box"] = terms["box"] + point_chamfer(box_points(model.box_head(fg, fs)), gt_points[:1])[0]
+    terms["box"] = terms["box"] + point_chamfer(box_points(model.box_of(fg, fs)), gt_points[:1])[0]
     item = shape.item
     mask = np.ones(len(item.centers), dtype=bool) if vertex_mask is None else np.asarray(vertex_mask)
     features = model.normalize(shape.features)
@@ -79,7 +81,7 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
         kids = shape.children[i]
         sd = model.struct_decoder(fs, use_edges=model.config.edges)
         gd = model.geom_decoder(fg, edges=sd["edge_list"])
-        pts = box_points(model.box_head(gd["children"], sd["children"]))[0]  # (K, 26, 3)
+        pts = box_points(model.box_of(gd["children"], sd["children"]))[0]  # (K, 26, 3)
         cost = point_chamfer(pts[None].detach(), gt_points[kids][:, None])  # (n, K)
         slot = match_children(cost, torch.zeros(len(kids), dtype=torch.long))
         target = torch.zeros_like(sd["exists"][0])
@@ -131,6 +133,24 @@ def _relation_terms(model, shape, i, sd, pts, slot, terms):
             terms["adj"] = terms["adj"] + (pa[:, None] - pb[None]).pow(2).sum(-1).min()
 
 
+def part_terms(model, shape):
+    """The part VAE's own terms of one shape, each part decoded from its code's mean."""
+    codes = model.label_codes(shape.label, shape.instance)
+    features = model.normalize(shape.features)
+    terms = {"part_recon": 0.0, "kl_p": 0.0}
+    for node in np.flatnonzero(shape.item.leaf):
+        p = shape.item.part[node]
+        s = act(model.struct_leaf(codes[node : node + 1]))
+        h = model.part_encoder(features[p][:, None], shape.centers[p : p + 1],
+                               scale_grad(s, model.config.structure_grad_geometry))
+        _, mu, logvar = model.part_sampler(h)
+        X, c = model.decode_leaf_geometry(mu, s)
+        terms["part_recon"] = terms["part_recon"] + (X[:, 0] - features[p]).pow(2).mean() \
+            + (c[0] - shape.centers[p]).pow(2).sum()  # fmt: skip
+        terms["kl_p"] = terms["kl_p"] + kl_divergence(mu, logvar)[0]
+    return terms
+
+
 def shape_losses(model, items, vertex_masks=None, z=None):
     """The reference path over a batch: the weighted total and the per-shape terms.
 
@@ -148,6 +168,8 @@ def shape_losses(model, items, vertex_masks=None, z=None):
         terms = decode_shape(model, shape, z_s, z_g, None if vertex_masks is None else vertex_masks[b])
         terms["kl_s"] = kl_divergence(mu_s, logvar_s)[0]
         terms["kl_g"] = kl_divergence(mu_g, logvar_g)[0]
+        if model.config.part_vae:
+            terms.update(part_terms(model, shape))
         per_shape.append(terms)
     names = per_shape[0].keys()
     means = {name: torch.stack([t[name] for t in per_shape]).mean() for name in names}

@@ -146,7 +146,7 @@ def load_run(path, shards=None, device="cpu"):
     vocab = Vocabulary.from_semantics(semantics)
     if state["labels"] != vocab.labels:
         raise InputError(ckpt, f"was trained on another label set than the shards {shard_path}")
-    model = DSGNet(len(vocab), vocab.allowed, Config.from_json(state["config"])).to(dev)
+    model = DSGNet(len(vocab), vocab.allowed, Config.from_json(state["config"]), leaf_kind=vocab.leaf_kind).to(dev)
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as exc:

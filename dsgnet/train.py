@@ -47,8 +47,13 @@ class Options:
     steps: int = 1000
     batch_size: int = 16
     lr: float = 1e-3
-    lr_decay: float = 0.9  # the paper: x0.9 every 100 steps
-    lr_decay_every: int = 100
+    lr_decay: float = 0.9  # the paper's factor
+    # The paper decays every 100 steps, which takes the rate to 5e-6 by step 5000: here
+    # every few epochs (at least every 100 steps), down to lr_min, so a run can last days.
+    lr_decay_epochs: float = 5.0
+    lr_decay_min_steps: int = 100
+    lr_min: float = 1e-5
+    weight_decay: float = 1e-5  # the authors' code (Adam's L2 term)
     seed: int = 0
     device: str = "cpu"
     vertex_parts: int = 16  # leaves per batch that get the vertex loss (the decode costs ~3 ms each)
@@ -57,6 +62,7 @@ class Options:
     eval_shapes: int = 8
     split: str = "train"
     time_limit: float = 0.0  # seconds; > 0 stops (with a checkpoint) after the step that crosses it
+    part_vae_first: int = 0  # cascaded training (the supplement): this many steps of the part VAE alone
 
 
 def batch_indices(n, batch_size, step, seed):
@@ -111,7 +117,7 @@ class Run:
             torch.manual_seed(options.seed)  # the initial weights
             mean, std = self.data.feature_stats(seed=options.seed)
             self.config = config or Config()
-            self.model = DSGNet(len(self.data.vocab), self.data.vocab.allowed, self.config, mean, std).to(self.device)
+            self.model = self._build_model(mean, std)
             self._make_optimizer()
             self.step = 0
             if self.rank == 0:
@@ -125,6 +131,7 @@ class Run:
 
     def _write_config(self):
         info = {"config": self.config.to_json(), "options": vars(self.options),
+                "lr_decay_every_steps": self.decay_every,
                 "shards": os.path.abspath(self.data.path),
                 "template_sha256": self.data.shards.template_sha256, "category": self.data.shards.category,
                 "semantics": self.data.shards.semantics, "labels": self.data.vocab.labels}  # fmt: skip
@@ -136,7 +143,7 @@ class Run:
         if state["labels"] != self.data.vocab.labels:
             raise InputError(path, "was trained on another label set than these shards'")
         self.config = Config.from_json(state["config"])
-        self.model = DSGNet(len(self.data.vocab), self.data.vocab.allowed, self.config).to(self.device)
+        self.model = self._build_model()
         self.model.load_state_dict(state["model"])
         self._make_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
@@ -146,11 +153,24 @@ class Run:
             _truncate_metrics(os.path.join(self.out, METRICS), self.step)
         self.log(f"resumed {self.out} at step {self.step}")
 
-    def _make_optimizer(self):
-        """Adam and the paper's step decay (x lr_decay every lr_decay_every steps)."""
+    def _build_model(self, mean=None, std=None):
+        vocab = self.data.vocab
+        return DSGNet(len(vocab), vocab.allowed, self.config, mean, std, leaf_kind=vocab.leaf_kind).to(self.device)
+
+    @property
+    def decay_every(self):
+        """Steps between learning-rate decays: ``lr_decay_epochs`` epochs, at least ``lr_decay_min_steps``."""
         o = self.options
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=o.lr)
-        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, o.lr_decay_every, o.lr_decay)
+        steps_per_epoch = math.ceil(len(self.data) / max(1, min(o.batch_size, len(self.data))))
+        return max(o.lr_decay_min_steps, round(o.lr_decay_epochs * steps_per_epoch))
+
+    def _make_optimizer(self):
+        """Adam with weight decay; ``x lr_decay`` every :attr:`decay_every` steps, never below ``lr_min``."""
+        o = self.options
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
+        every, floor = self.decay_every, min(1.0, o.lr_min / o.lr)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda step: max(floor, o.lr_decay ** (step // every)))
 
     def save(self):
         if self.rank != 0:
@@ -164,11 +184,16 @@ class Run:
     # -- steps ------------------------------------------------------------------------
 
     def noise(self, items):
-        """``(B, 2, latent)``: the sampling noise of each shape at this step, from (seed, step, shape)."""
-        latent = self.config.latent
-        rows = [np.random.default_rng([self.options.seed, self.step, self.data.position[it.shape_id]])
-                .standard_normal((2, latent)) for it in items]  # fmt: skip
-        return torch.as_tensor(np.stack(rows), dtype=torch.float32, device=self.device)
+        """The sampling noise of each shape at this step, from (seed, step, shape).
+
+        Returns ``(B, 2, latent)`` for the shape codes and ``(P, feat)`` for the part codes
+        (the items' parts in order).
+        """
+        c = self.config
+        rngs = [np.random.default_rng([self.options.seed, self.step, self.data.position[it.shape_id]]) for it in items]
+        codes = np.stack([rng.standard_normal((2, c.latent)) for rng in rngs])
+        parts = np.concatenate([rng.standard_normal((len(it.centers), c.feat)) for rng, it in zip(rngs, items)])
+        return tuple(torch.as_tensor(x, dtype=torch.float32, device=self.device) for x in (codes, parts))
 
     def local_items(self, step):
         o = self.options
@@ -184,9 +209,11 @@ class Run:
         items = self.local_items(self.step)
         seed = [o.seed, self.step, self.rank]
         batch = collate(items, o.vertex_parts // self.world, seed=seed, device=self.device)
+        parts_only = self.step < o.part_vae_first
         pair = collate(pair_items(items), o.vertex_parts // self.world, seed=seed + [1], device=self.device) \
-            if self.config.cycle and len(items) > 1 else None  # fmt: skip
-        out = self.model(batch, pair, noise=self.noise(items))
+            if self.config.cycle and len(items) > 1 and not parts_only else None  # fmt: skip
+        noise, part_noise = self.noise(items)
+        out = self.model(batch, pair, noise=noise, part_noise=part_noise, parts_only=parts_only)
         if not torch.isfinite(out["loss"]):
             raise FloatingPointError(f"step {self.step + 1}: the loss is {out['loss'].item()}; lower --lr")
         self.optimizer.zero_grad(set_to_none=False)

@@ -10,8 +10,9 @@ from acapkit.errors import InputError
 from acapkit.shards import open_shards
 from dsgnet import reference
 from dsgnet.data import TreeDataset, collate, shape_item
-from dsgnet.model import Config, DSGNet
+from dsgnet.model import PART_TERMS, Config, DSGNet
 from dsgnet.modules import (
+    LatentNorm,
     MeshConv,
     MeshPyramid,
     VertexOperator,
@@ -31,7 +32,7 @@ def data(synchair_shards):
 def make_model(data, **config):
     torch.manual_seed(0)
     mean, std = data.feature_stats()
-    return DSGNet(len(data.vocab), data.vocab.allowed, Config(**config), mean, std)
+    return DSGNet(len(data.vocab), data.vocab.allowed, Config(**config), mean, std, leaf_kind=data.vocab.leaf_kind)
 
 
 def gradients(model):
@@ -63,7 +64,9 @@ def test_batched_path_matches_the_per_shape_reference(data, edges):
     In float64, so that what is compared is the bookkeeping, not the order of float32 sums
     over a million vertex rows.
     """
-    model = make_model(data, edges=edges).double()
+    # eval mode: the batch-normalised code means then use running statistics, not the
+    # batch's, which the one-shape-at-a-time reference cannot see
+    model = make_model(data, edges=edges).double().eval()
     items = [data[i] for i in range(len(data))]
     out = model(collate(items, dtype=torch.float64))
     out["loss"].backward()
@@ -95,6 +98,75 @@ def test_cycle_terms_reach_both_encoders(data):
         assert any(n.startswith(module) and g.abs().sum() > 0 for n, g in grads.items()), module
 
 
+def _cycle_gradients(model, items, term, shape=0):
+    """Gradients of one shape's cycle term w.r.t. every shape's codes: ``(dz_s, dz_g)``, each ``(B, latent)``."""
+    batch, pair = collate(items), collate(pair_items(items))
+    torch.manual_seed(1)
+    z_s = torch.randn(len(items), model.config.latent, requires_grad=True)
+    z_g = torch.randn(len(items), model.config.latent, requires_grad=True)
+    _, trace = model.decode(batch, z_s, z_g)
+    terms = model.cycle_terms(batch, pair, trace, z_s, z_g, z_s, z_g)
+    return torch.autograd.grad(terms[term][shape], [z_s, z_g], allow_unused=True)
+
+
+def _touched(grad):
+    """Which rows (shapes) of a code gradient are non-zero."""
+    return [] if grad is None else torch.nonzero(grad.abs().sum(-1) > 0)[:, 0].tolist()
+
+
+def test_cycle_mixes_the_structure_of_a_with_the_geometry_of_b(data):
+    """Shape 0's cycle reads A = shape 0 and B = shape 1, each for the right half of its code.
+
+    ``cycle_code`` of pair (A, B) decodes ``C = (S_A, G_B)``: it must depend on S_A and
+    G_B and on nothing else (it fails if G_A stands in for G_B, S_B for S_A, or the pair
+    permutation is the identity). ``cycle_recon`` decodes ``A' = (S_C, G_A)`` and
+    ``B' = (S_B, G_C)``, so it reads both codes of both shapes.
+    """
+    model = make_model(data).eval()  # running statistics in LatentNorm: each code read on its own
+    items = [data[i] for i in range(3)]
+    dz_s, dz_g = _cycle_gradients(model, items, "cycle_code")
+    assert _touched(dz_s) == [0] and _touched(dz_g) == [1]
+    dz_s, dz_g = _cycle_gradients(model, items, "cycle_recon")
+    assert _touched(dz_s) == [0, 1] and _touched(dz_g) == [0, 1]
+
+
+def test_part_vae_first_stage_trains_the_part_vae_alone(data):
+    model = make_model(data)
+    b = collate([data[0], data[1]])
+    out = model(b, parts_only=True)
+    assert set(out["terms"]) == set(PART_TERMS) and out["terms"]["part_recon"] > 0
+    out["loss"].backward()
+    trained = {n.split(".")[0] for n, g in gradients(model).items() if g.abs().sum() > 0}
+    assert trained == {"part_encoder", "part_decoder", "part_sampler"}
+    full = model(b)["terms"]
+    assert set(PART_TERMS) <= set(full) and "exists" in full
+    noisy = model(b, part_noise=torch.randn(len(b.centers), model.config.feat))["terms"]["part_recon"]
+    assert noisy != full["part_recon"]
+
+
+def test_a_leaf_kind_label_ends_its_branch(data):
+    """Decoding stops at labels the semantics call leaves, whatever the leaf logit says."""
+    model = make_model(data).eval()
+    with torch.no_grad():  # every slot exists and nothing is a leaf by its logit
+        model.struct_decoder.exists.bias.fill_(50.0)
+        model.struct_decoder.leaf.bias.fill_(-50.0)
+    shapes = model.decode_trees(torch.zeros(2, model.config.latent), torch.zeros(2, model.config.latent),
+                                max_depth=4, max_parts=500)  # fmt: skip
+    leaf_kind = data.vocab.leaf_kind
+    seen = []
+
+    def visit(node):
+        seen.append(node["label"])
+        if leaf_kind[node["label"]]:
+            assert not node["children"], data.vocab.labels[node["label"]]
+        for child in node["children"]:
+            visit(child)
+
+    for shape in shapes:
+        visit(shape["root"])
+    assert any(leaf_kind[label] for label in seen)
+
+
 def test_noise_changes_codes_and_no_noise_is_the_mean(data):
     model = make_model(data)
     b = collate([data[0], data[1]])
@@ -102,6 +174,28 @@ def test_noise_changes_codes_and_no_noise_is_the_mean(data):
     assert a == again
     noisy = model(b, noise=torch.randn(2, 2, model.config.latent))["loss"]
     assert noisy != a
+
+
+def test_latent_norm_standardises_the_batch_and_keeps_running_statistics():
+    def standardised(x, mean, var):
+        return ((x - mean) / (var + 1e-5).sqrt()).detach()
+
+    norm = LatentNorm(3)
+    x = torch.tensor([[1.0, 10.0, -5.0], [1.1, 30.0, -5.0], [0.9, 20.0, -4.0]], requires_grad=True)
+    mean, var = x.mean(0), x.var(0, unbiased=False)
+    y = norm(x)
+    np.testing.assert_allclose(y.mean(0).detach(), 0.0, atol=1e-6)
+    np.testing.assert_allclose(y.var(0, unbiased=False).detach(), 1.0, atol=3e-3)  # small spreads become unit ones
+    np.testing.assert_allclose(norm.running_mean, 0.1 * mean.detach(), rtol=1e-6)
+    # the cycle's re-encoded codes: the last batch's statistics
+    np.testing.assert_allclose(norm(x[:2] * 3, reuse_batch_stats=True).detach(), standardised(x[:2] * 3, mean, var),
+                               rtol=1e-5)  # fmt: skip
+    y[:, 0].sum().backward()  # the gradient runs through the batch statistics: a common shift changes nothing
+    np.testing.assert_allclose(x.grad[:, 0].sum().item(), 0.0, atol=1e-5)
+    norm.eval()
+    np.testing.assert_allclose(norm(x).detach(), standardised(x, norm.running_mean, norm.running_var))
+    one_row = LatentNorm(3).train()(x[:1]).detach()  # a batch of one: the running statistics
+    np.testing.assert_allclose(one_row, standardised(x[:1], torch.zeros(3), torch.ones(3)))
 
 
 def test_pooling_interpolates_linear_fields_exactly():

@@ -101,8 +101,16 @@ def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
     single = Run(synchair_shards, tmp_path / "one", options, small(cycle=False), log=lambda *_: None)
     single.train()
     np.testing.assert_allclose(losses(tmp_path / "ddp"), losses(tmp_path / "one"), rtol=1e-5)
+    compared = []
     for a, b in zip(params, single.model.parameters()):
-        np.testing.assert_allclose(a, b.detach().numpy(), rtol=0, atol=1e-4)  # Adam: 3e-3 per 3 steps
+        # Adam moves an entry by ~1e-3 a step whatever its gradient's size, so entries whose
+        # gradient is zero but for rounding (the batch-normalised codes are blind to a shift
+        # common to all roots: the root label's weights) move in a direction rounding picks
+        rms = single.optimizer.state[b]["exp_avg_sq"].sqrt().numpy()
+        real = rms > 1e-6 * rms.max()
+        np.testing.assert_allclose(a[real], b.detach().numpy()[real], rtol=0, atol=1e-4)  # Adam: 3e-3 per 3 steps
+        compared.append(real.mean())
+    assert np.mean(compared) > 0.9
 
 
 def test_cli_train_writes_the_run_and_refuses_to_overwrite(synchair_shards, tmp_path):
