@@ -20,6 +20,7 @@ offset tables, so one shape is a few slices: O(1) random access. See ``docs/shar
 """
 
 import contextlib
+import errno
 import functools
 import hashlib
 import json
@@ -384,6 +385,7 @@ class ShardWriter:
                 temps.append(tmp)
                 records = (self._load(sid) for sid in chunk)
                 totals = np.sum([self._counts[sid] for sid in chunk], axis=0)
+                reserve(tmp, int(totals[0]) * part_bytes + (1 << 20) * (1 + int(totals[0]) // 256))
                 parts, nodes = write_shard(tmp, records, {**self.header, "shard_index": k}, totals)
                 digest = sha256_file(tmp)
                 entries.append({"file": f"shard-{k:05d}-{digest[:8]}.h5", "sha256": digest,
@@ -447,6 +449,27 @@ class ShardWriter:
 def part_nbytes(feature_dtype="float32"):
     """Bytes of one part's arrays in a shard: its feature and its vertices (float32)."""
     return N_VERTICES * (len(CHANNELS) * np.dtype(feature_dtype).itemsize + 3 * 4)
+
+
+def reserve(path, nbytes):
+    """Raise OSError now if ``nbytes`` do not fit at ``path`` (a full disk, a quota).
+
+    HDF5 that runs out of space mid-file leaves a handle that crashes the interpreter
+    later (a segmentation fault at exit, seen on a full tmpfs), so a shard's room is
+    allocated (``posix_fallocate``) and released just before it is written; a file
+    system that cannot allocate ahead is not checked. The file is removed either way.
+    """
+    fd = os.open(path, os.O_CREAT | os.O_WRONLY | os.O_TRUNC, 0o644)
+    try:
+        os.posix_fallocate(fd, 0, max(int(nbytes), 1))
+    except OSError as exc:
+        if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+            raise
+    except AttributeError:  # no posix_fallocate (not Linux)
+        pass
+    finally:
+        os.close(fd)
+        os.remove(path)
 
 
 def cut_shards(ids, sizes, max_shapes, max_bytes=None):

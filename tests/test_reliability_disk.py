@@ -71,9 +71,12 @@ def test_shards_that_do_not_fit_leave_the_previous_set(two_chairs, tmp_path):
         before = {name: (out / name).read_bytes() for name in _files(out) if not name.startswith(".cache")}
         used = sum(os.path.getsize(os.path.join(r, n)) for r, _, ns in os.walk(disk) for n in ns)
         resize(f"{used // 1024 + 600}k")  # room for the cache, not for a second copy of the shards
-        result = invoke(main, "preprocess", two_chairs, "--out", out, "--workers", "1", "--shard-size-mb", "1", "-q")
-        assert result.exit_code == WRITE_FAILED, result.output
-        assert "No space left on device" in result.output
+        # in a process of its own: HDF5 that hit the full disk used to crash it at exit (status -11)
+        args = [str(two_chairs), "--out", str(out), "--workers", "1", "--shard-size-mb", "1", "-q"]
+        done = subprocess.run([sys.executable, "-m", "acapkit", "preprocess", *args], capture_output=True,
+                              text=True, env={**os.environ, "PYTHONPATH": os.getcwd()})  # fmt: skip
+        assert done.returncode == WRITE_FAILED, done.stderr
+        assert "No space left on device" in done.stderr and len(done.stderr.strip().splitlines()) == 1
         after = {name: (out / name).read_bytes() for name in _files(out) if not name.startswith(".cache")}
         assert after.keys() == before.keys() and after["manifest.json"] == before["manifest.json"]
         assert shards.open_shards(out).verify() == []
