@@ -16,8 +16,10 @@ matrix of the rotation and ``S`` the symmetric stretch of the polar decompositio
   is cached (:class:`ACAPReference`).
 """
 
+import atexit
 import functools
 import hashlib
+import weakref
 
 import numpy as np
 import scipy.sparse as sp
@@ -177,6 +179,9 @@ class ACAPReference:
         A = self.laplacian[1:, 1:].tocsr()
         A.sort_indices()
         ip, ix = A.indptr.astype(np.int32), A.indices.astype(np.int32)
+        if not _FACTORED:
+            atexit.register(_free_factors)
+        _FACTORED.add(self)
         return cholespy.CholeskySolverD(A.shape[0], ip, ix, A.data.astype(np.float64), cholespy.MatrixType.CSR)
 
     def _check_connected(self):
@@ -249,6 +254,16 @@ class ACAPReference:
         p[0] = 0.0
         p[1:] = self.solve_pinned(b[1:])
         return p
+
+
+#: References holding a Cholesky factor (freed at exit: nanobind, under cholespy, warns of
+#: "leaked functions" when its objects outlive the interpreter's teardown).
+_FACTORED = weakref.WeakSet()
+
+
+def _free_factors():
+    for ref in list(_FACTORED):
+        ref.__dict__.pop("cholesky", None)
 
 
 def one_ring_operator(src, dst, d, n):
