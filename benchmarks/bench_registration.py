@@ -84,7 +84,8 @@ def main():
         except ImportError:
             print("  (baseline skipped: trimesh's nricp_amberg needs rtree: pip install rtree)")
             args.skip_baseline = True
-    header = f"{'part':14s} {'ours s':>7s} {'cpu s':>6s} {'chamfer':>9s} {'hausdorff':>9s} {'inv':>4s} {'min det':>8s}"
+    header = (f"{'part':14s} {'ours s':>7s} {'cpu s':>6s} {'chamfer':>9s} {'hausdorff':>9s} {'inv':>4s} "
+              f"{'min det':>8s} {'rt mean':>8s} {'rt max':>8s}")  # fmt: skip
     if not args.skip_baseline:
         header += f" | {'amberg s':>8s} {'chamfer':>9s} {'inv':>5s} | {'time x':>6s} {'error x':>7s}"
     print(header)
@@ -95,7 +96,8 @@ def main():
         cpu = time.process_time() - cpu
         r = ours.report
         line = (f"{name:14s} {r['seconds']:7.2f} {cpu:6.2f} {r['chamfer_mean']:9.2e} {r['hausdorff']:9.2e} "
-                f"{r['inverted_triangles']:4d} {r['min_det']:8.3f}")  # fmt: skip
+                f"{r['inverted_triangles']:4d} {r['min_det']:8.3f} {r['acap_roundtrip_mean']:8.1e} "
+                f"{r['acap_roundtrip_max']:8.1e}")  # fmt: skip
         if not args.skip_baseline:
             base_v, seconds, box = amberg(v, f)
             b = registration.quality_report(base_v, v, f, box=box)
