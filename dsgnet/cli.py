@@ -152,7 +152,8 @@ def _train_summary(records, out, seconds, steps_run):
     click.echo(f"{steps_run} steps in {seconds:.0f} s, {rate:.1f} shapes/s (last {len(window)} steps)")
     first = records[0]
     click.echo(f"{'term':<14}{'first':>12}{'last':>12}")
-    for key in ("loss", "geometry", "vertex", "box", "exists", "label", "edges", "cycle_code", "cycle_recon"):
+    for key in ("loss", "geometry", "vertex", "part_recon", "box", "exists", "label", "edges", "cycle_code",
+                "cycle_recon"):
         if key in last:
             click.echo(f"{key:<14}{first[key]:>12.4g}{last[key]:>12.4g}")
     ev = [r for r in records if "eval_vertex_rms" in r]
@@ -165,7 +166,8 @@ def _train_summary(records, out, seconds, steps_run):
 @main.command()
 @click.option("--out", "out_dir", default="demo", show_default=True, type=click.Path(file_okay=False),
               help="Folder for everything the demo makes.")
-@click.option("--steps", default=60, show_default=True, help="Training steps (about 2 s each on 2 cores).")
+@click.option("--steps", default=400, show_default=True, type=click.IntRange(min=1),
+              help="Training steps (about a third of a second each on 2 cores).")
 @click.option("--workers", default=2, show_default=True, help="Processes for SynChair and preprocessing.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing.")
 def demo(out_dir, steps, workers, quiet):
@@ -173,15 +175,18 @@ def demo(out_dir, steps, workers, quiet):
 
     \b
     1. the geometry core on a demo part, OUT/part/;
-    2. six SynChair shapes (OUT/synchair/) preprocessed into shards (OUT/shards/), one
-       decoded back (OUT/decoded/) and all six drawn from their features (OUT/shapes.png);
-    3. a short DSG-Net training run on them (OUT/run/: checkpoint, metrics.jsonl, loss.png);
-    4. reconstructed, generated, mixed (structure of one shape, geometry of another) and
-       interpolated shapes: meshes, GLB, tree JSON and a picture each in
-       OUT/reconstruct/, OUT/generate/, OUT/mix/, OUT/interpolate/.
+    2. six SynChair shapes, three structures in two geometries (OUT/synchair/),
+       preprocessed into shards (OUT/shards/), one decoded back (OUT/decoded/) and all six
+       drawn from their features (OUT/shapes.png);
+    3. a short DSG-Net training run on the training split (OUT/run/: checkpoint,
+       metrics.jsonl, loss.png; without the cycle, for time);
+    4. training shapes reconstructed from their codes (each with its own tree), a mix
+       (the structure of one, the geometry of another), generated and interpolated
+       shapes: meshes, GLB, tree JSON and a picture each in OUT/reconstruct/, OUT/mix/,
+       OUT/generate/, OUT/interpolate/.
 
-    Sixty steps on six shapes make a model that has begun to learn, not a good one:
-    train longer on more shapes (`acapkit synchair`, `acapkit preprocess`,
+    A few shapes learned for a few minutes: the run reproduces what it saw, it does not
+    generalise. Train on more shapes (`acapkit synchair`, `acapkit preprocess`,
     `dsgnet train`) for that.
     """
     from acapkit.errors import InputError

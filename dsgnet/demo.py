@@ -15,13 +15,18 @@ from dsgnet.train import Options, Run
 from pipelines.quickstart import run_quickstart
 
 
-def run_demo(out_dir, steps=60, workers=2, log=print):
-    """Run the chain into ``out_dir``; returns the paths of the pictures (a dict)."""
+def run_demo(out_dir, steps=400, workers=2, log=print):
+    """Run the chain into ``out_dir``; returns the paths of the pictures (a dict).
+
+    The run learns the demo's training shapes (without the cycle, which triples the cost
+    of a step): reconstructions and the mix use training shapes, so they show what the
+    model learned, not how it generalises from a handful of shapes.
+    """
     made = run_quickstart(out_dir, workers=workers, log=log)
     shard_dir = os.path.join(out_dir, "shards")
     run_dir = os.path.join(out_dir, "run")
     options = Options(steps=steps, batch_size=16, eval_every=max(1, steps // 4), checkpoint_every=steps, split="train")
-    run = Run(shard_dir, run_dir, options, Config(), resume=True, log=lambda *_: None)
+    run = Run(shard_dir, run_dir, options, Config(cycle=False), resume=True, log=lambda *_: None)
     records = run.train()
     ev = [r for r in records if "eval_vertex_rms" in r]
     log(f"training: {run.step} steps on {len(run.data)} shapes -> {run_dir} (loss {records[0]['loss']:.0f} -> "
@@ -29,10 +34,10 @@ def run_demo(out_dir, steps=60, workers=2, log=print):
         f"{ev[-1]['eval_vertex_rms']:.3f}; curve {os.path.join(run_dir, 'loss.png')})")  # fmt: skip
 
     loaded = load_run(run_dir)
-    ids = sorted(loaded.shards.ids)
-    a, b = ids[0], ids[-1]
+    trained = sorted(loaded.shards.split("train"))
+    a, b = _mix_pair(loaded, trained)
     plans = {
-        "reconstruct": plan_reconstruct(loaded, ids[:3]),
+        "reconstruct": plan_reconstruct(loaded, trained[:4]),
         "generate": plan_generate(loaded, 6, seed=0),
         "mix": plan_mix(loaded, a, b),
         "interpolate": plan_interpolate(loaded, a, b, mode="joint", steps=4),
@@ -44,3 +49,13 @@ def run_demo(out_dir, steps=60, workers=2, log=print):
         pictures[name] = os.path.join(folder, f"{plan.command}.png")
         log(f"{name}: {len(plan.items)} shapes -> {folder} ({pictures[name]})")
     return {"quickstart": made, "run": run_dir, "pictures": pictures}
+
+
+def _mix_pair(run, ids):
+    """Two shapes of ``ids`` with other structures and other geometries (SynChair metadata), else the first and last."""
+    meta = {sid: run.shards.get(sid, features=False, vertices=False).meta for sid in ids}
+    for a in ids:
+        for b in ids:
+            if all(meta[a].get(key) != meta[b].get(key) for key in ("structure", "geometry")):
+                return a, b
+    return ids[0], ids[-1]

@@ -411,8 +411,9 @@ class DSGNet(nn.Module):
         codes = self.label_codes(batch.label, batch.instance)
         cond, h = self.encode_parts(batch, codes, features, batch.centers)
         z_p, mu_p, logvar_p = self.part_sampler(h, part_noise)
-        terms = self.part_terms(batch, features, cond, z_p, mu_p, logvar_p) if self.config.part_vae or parts_only \
-            else {}  # fmt: skip
+        terms = {}
+        if self.config.part_vae or parts_only:
+            terms.update(self.part_terms(batch, features, cond, z_p, mu_p, logvar_p))
         if not parts_only:
             s_root, g_root = self.encode(batch, codes=codes, part_geometry=mu_p)
             z_s, mu_s, logvar_s = self.struct_sampler(s_root, None if noise is None else noise[:, 0])

@@ -103,8 +103,8 @@ class Run:
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise InputError("--device", "cuda is not available on this machine")
         self.data = TreeDataset(shards, split=options.split)
-        eval_split = "test" if self.data.shards.split("test") else options.split
-        self.eval_ids = sorted(self.data.shards.split(eval_split))[: options.eval_shapes]
+        held_out = self.data.shards.split("test")
+        self.eval_ids = sorted(held_out or self.data.ids)[: options.eval_shapes]
         if options.batch_size % self.world:
             raise InputError("--batch-size", f"{options.batch_size} does not split over {self.world} processes")
         os.makedirs(self.out, exist_ok=True)

@@ -13,8 +13,10 @@ from acapkit.template import get_template
 from pipelines.preprocess import preprocess
 from pipelines.stages import Params
 
-#: The SynChair subset: structures spread over back types, leg styles and arms.
-STRUCTURES = (0, 9, 21, 32, 45, 53)
+#: The SynChair subset: three structures (back types, leg styles, arms) in two geometries
+#: each, so that mixing one shape's structure with another's geometry shows both.
+STRUCTURES = (0, 21, 45)
+VARIATIONS = 2
 
 
 def run_quickstart(out_dir, workers=2, log=print):
@@ -25,7 +27,7 @@ def run_quickstart(out_dir, workers=2, log=print):
         " of its diagonal")  # fmt: skip
 
     data = os.path.join(out_dir, "synchair")
-    made = synchair.generate(data, structures=list(STRUCTURES), variations=1, workers=workers)
+    made = synchair.generate(data, structures=list(STRUCTURES), variations=VARIATIONS, workers=workers)
     log(f"SynChair: {made['shapes']} shapes ({len(STRUCTURES)} structures) -> {data}")
 
     shard_dir = os.path.join(out_dir, "shards")

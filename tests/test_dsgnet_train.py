@@ -62,6 +62,21 @@ def test_loss_falls_on_a_tiny_set(synchair_shards, tmp_path):
         assert after[name] < before[name], name
 
 
+def test_each_shape_decodes_to_its_own_tree(synchair_shards, tmp_path):
+    """Overfit, small (benchmarks/bench_overfit.py is the full check): two structures (10 and
+    16 parts) x two geometries, decoded freely from their codes' means, each to its own tree."""
+    from dsgnet.evaluate import evaluate_reconstruction
+    from dsgnet.runs import load_run
+
+    options = Options(steps=150, batch_size=4, eval_every=0, checkpoint_every=150, split=None)
+    config = Config(feat=64, hidden=64, latent=32, part_hidden=64, part_channels=(8, 4), cycle=False)
+    Run(synchair_shards, tmp_path / "r", options, config, log=lambda *_: None).train()
+    result = evaluate_reconstruction(load_run(tmp_path / "r"), split="all", with_emd=False, workers=1)
+    assert [(r["shape_id"], r["his"]) for r in result.shapes] == [(r["shape_id"], 0.0) for r in result.shapes]
+    assert sorted({r["parts"] for r in result.shapes}) == [10, 16]
+    assert result.figures["cd"] < 5e-3
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
