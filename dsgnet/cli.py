@@ -75,6 +75,8 @@ def info(device, quiet):
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its last checkpoint.")
 @click.option("--no-cycle", is_flag=True, help="Ablation: no cycled disentanglement.")
 @click.option("--no-edges", is_flag=True, help="Ablation: no relations (no message passing, no edge terms).")
+@click.option("--cycle-after", default=200, show_default=True, type=click.IntRange(min=0),
+              help="Steps before the cycle's terms join the loss.")
 @click.option("--part-vae-first", default=0, show_default=True, type=click.IntRange(min=0),
               help="Cascaded training: this many steps of the part VAE alone before the whole model.")
 @click.option("--vertex-parts", default=16, show_default=True,
@@ -87,7 +89,7 @@ def info(device, quiet):
 @click.option("--threads", default=0, help="Torch CPU threads (0: torch's default, all cores).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress and no summary.")
 def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, seed, device, resume, no_cycle, no_edges,
-          part_vae_first, vertex_parts, checkpoint_every, eval_every, time_limit, threads, quiet):
+          cycle_after, part_vae_first, vertex_parts, checkpoint_every, eval_every, time_limit, threads, quiet):
     """Train DSG-Net on the train split of SHARDS (from `acapkit preprocess`).
 
     Writes into OUT a checkpoint (every --checkpoint-every steps and at the end),
@@ -108,7 +110,8 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
     if threads:
         torch.set_num_threads(threads)
     options = Options(steps=steps, batch_size=batch_size, lr=lr, lr_decay_epochs=lr_decay_epochs,
-                      weight_decay=weight_decay, part_vae_first=part_vae_first, seed=seed, device=device,
+                      weight_decay=weight_decay, part_vae_first=part_vae_first, cycle_after=cycle_after, seed=seed,
+                      device=device,
                       vertex_parts=vertex_parts, checkpoint_every=checkpoint_every, eval_every=eval_every,
                       time_limit=60.0 * time_limit)
     config = Config(cycle=not no_cycle, edges=not no_edges)

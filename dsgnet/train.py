@@ -63,6 +63,9 @@ class Options:
     split: str = "train"
     time_limit: float = 0.0  # seconds; > 0 stops (with a checkpoint) after the step that crosses it
     part_vae_first: int = 0  # cascaded training (the supplement): this many steps of the part VAE alone
+    # The cycle decodes C = (S_A, G_B); before the model reconstructs anything, C is noise
+    # and its terms only slow the rest down (measured: docs/benchmarks.md, the overfit table)
+    cycle_after: int = 200
 
 
 def batch_indices(n, batch_size, step, seed):
@@ -211,7 +214,8 @@ class Run:
         batch = collate(items, o.vertex_parts // self.world, seed=seed, device=self.device)
         parts_only = self.step < o.part_vae_first
         pair = collate(pair_items(items), o.vertex_parts // self.world, seed=seed + [1], device=self.device) \
-            if self.config.cycle and len(items) > 1 and not parts_only else None  # fmt: skip
+            if self.config.cycle and len(items) > 1 and not parts_only and self.step >= o.cycle_after \
+            else None  # fmt: skip
         noise, part_noise = self.noise(items)
         out = self.model(batch, pair, noise=noise, part_noise=part_noise, parts_only=parts_only)
         if not torch.isfinite(out["loss"]):

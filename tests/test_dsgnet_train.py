@@ -13,7 +13,7 @@ from dsgnet.data import collate
 from dsgnet.model import Config
 from dsgnet.train import Options, Run, batch_indices, read_metrics
 
-FAST = dict(batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8)
+FAST = dict(batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8, cycle_after=1)
 
 
 def small(**switches):
@@ -42,6 +42,8 @@ def test_stopped_and_resumed_run_ends_like_an_uninterrupted_one(synchair_shards,
     resumed.train()
     assert len(losses(tmp_path / "b")) == 3
     assert losses(tmp_path / "a") == losses(tmp_path / "b")
+    records = read_metrics(os.path.join(tmp_path / "b", "metrics.jsonl"))
+    assert ["cycle_code" in r for r in records] == [False, True, True]  # the cycle joins after cycle_after steps
     for (name, p), q in zip(straight.model.state_dict().items(), resumed.model.state_dict().values()):
         assert torch.equal(p, q), name
     assert os.path.exists(tmp_path / "b" / "loss.png")
@@ -130,7 +132,8 @@ def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
 
 def test_cli_train_writes_the_run_and_refuses_to_overwrite(synchair_shards, tmp_path):
     out = str(tmp_path / "run")
-    args = ["train", synchair_shards, "--out", out, "--steps", "2", "--batch-size", "2", "--eval-every", "2"]
+    args = ["train", synchair_shards, "--out", out, "--steps", "2", "--batch-size", "2", "--eval-every", "2",
+            "--cycle-after", "0"]
     res = CliRunner().invoke(main, args)
     assert res.exit_code == 0, res.output
     assert "shapes/s" in res.output and "held-out RMS vertex error" in res.output
@@ -150,7 +153,7 @@ def test_cli_train_writes_the_run_and_refuses_to_overwrite(synchair_shards, tmp_
 def test_cli_ablation_switches(synchair_shards, tmp_path, flag):
     out = str(tmp_path / "run")
     res = CliRunner().invoke(main, ["train", synchair_shards, "--out", out, "--steps", "1", "--batch-size", "2",
-                                    "--eval-every", "0", flag, "-q"])  # fmt: skip
+                                    "--eval-every", "0", "--cycle-after", "0", flag, "-q"])  # fmt: skip
     assert res.exit_code == 0, res.output
     assert res.output == ""
     rec = read_metrics(os.path.join(out, "metrics.jsonl"))[0]
