@@ -82,10 +82,9 @@ class Config:
     cycle: bool = True  # False: the "without cycle disentanglement" ablation
     part_vae: bool = True  # the part VAE's own reconstruction and KL terms (Eq. 1); False: the code only
     latent_norm: bool = True  # batch-normalised code means (dsgnet.modules.LatentNorm)
-    # Scale of the gradient the geometry terms (through the part VAE's condition) and the
-    # box terms send into the structure features; see docs/dsgnet.md, "Why every tree came out the same".
+    # Scale of the gradient the geometry terms send into the structure features through the
+    # part VAE's condition (0: none); see docs/dsgnet.md, "Why every tree came out the same".
     structure_grad_geometry: float = 0.0
-    structure_grad_box: float = 1.0
     weights: dict = field(default_factory=lambda: dict(LOSS_WEIGHTS))
 
     def to_json(self):
@@ -235,7 +234,7 @@ class DSGNet(nn.Module):
 
         gt_points = box_points(batch.box)
         fs, fg = act(self.struct_root(z_s)), act(self.geom_root(z_g))
-        root_box = self.box_of(fg, fs)
+        root_box = self.box_head(fg, fs)
         add("box", point_chamfer(box_points(root_box), gt_points[batch.roots]), batch.shape[batch.roots])
         trace, leaf_inputs = [], []
         features = self.part_features(batch) if features is None else features
@@ -251,7 +250,7 @@ class DSGNet(nn.Module):
             parent_rows = lo + inner
             sd = self.struct_decoder(fs[inner], use_edges=self.config.edges)
             gd = self.geom_decoder(fg[inner], edges=sd["edge_list"])
-            pts = box_points(self.box_of(gd["children"], sd["children"]))  # (n, K, 26, 3)
+            pts = box_points(self.box_head(gd["children"], sd["children"]))  # (n, K, 26, 3)
             cost = point_chamfer(pts[cpos].detach(), gt_points[child][:, None])  # (nc, K)
             slot = match_children(cost, cpos)
             level = _level_losses(self, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi)
@@ -274,10 +273,6 @@ class DSGNet(nn.Module):
         """Dec_PG: ``(n, feat), (n, feat) -> (V, n, 9)`` normalised vertex-major features, ``(n, 3)`` centres."""
         return self.part_decoder(geometry, scale_grad(structure, self.config.structure_grad_geometry))
 
-    def box_of(self, geometry, structure):
-        """The box head: ``(..., feat), (..., feat) -> (..., 12)``."""
-        return self.box_head(geometry, scale_grad(structure, self.config.structure_grad_box))
-
     # -- decoding without ground truth ---------------------------------------------------
 
     @torch.no_grad()
@@ -289,8 +284,8 @@ class DSGNet(nn.Module):
         its leaf logit is positive, when it has no existing children, or at
         ``max_depth``; once a shape has ``max_parts`` leaves, no more children are added
         (an untrained model would grow trees without end). Leaves decode their ACAP
-        feature and centre with Dec_PG; relations are the positive relation logits among existing
-        siblings.
+        feature and centre with Dec_PG; relations are the positive relation logits among
+        existing siblings.
 
         Returns
         -------
@@ -310,7 +305,7 @@ class DSGNet(nn.Module):
 
     def _decode_node(self, fs, fg, label, depth, limits, parts, leaf=False):
         max_depth, max_parts = limits
-        node = {"label": int(label), "box": self.box_of(fg, fs)[0].cpu().numpy(), "children": [], "edges": [],
+        node = {"label": int(label), "box": self.box_head(fg, fs)[0].cpu().numpy(), "children": [], "edges": [],
                 "part": None}  # fmt: skip
         if not leaf and depth < max_depth and len(parts) < max_parts:
             sd = self.struct_decoder(fs, use_edges=self.config.edges)

@@ -72,7 +72,7 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
     terms = defaultdict(lambda: z_s.new_zeros(()))
     gt_points = box_points(shape.box)
     fs, fg = act(model.struct_root(z_s)), act(model.geom_root(z_g))
-    terms["box"] = terms["box"] + point_chamfer(box_points(model.box_of(fg, fs)), gt_points[:1])[0]
+    terms["box"] = terms["box"] + point_chamfer(box_points(model.box_head(fg, fs)), gt_points[:1])[0]
     item = shape.item
     mask = np.ones(len(item.centers), dtype=bool) if vertex_mask is None else np.asarray(vertex_mask)
     features = model.normalize(shape.features)
@@ -81,7 +81,7 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
         kids = shape.children[i]
         sd = model.struct_decoder(fs, use_edges=model.config.edges)
         gd = model.geom_decoder(fg, edges=sd["edge_list"])
-        pts = box_points(model.box_of(gd["children"], sd["children"]))[0]  # (K, 26, 3)
+        pts = box_points(model.box_head(gd["children"], sd["children"]))[0]  # (K, 26, 3)
         cost = point_chamfer(pts[None].detach(), gt_points[kids][:, None])  # (n, K)
         slot = match_children(cost, torch.zeros(len(kids), dtype=torch.long))
         target = torch.zeros_like(sd["exists"][0])
