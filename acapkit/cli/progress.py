@@ -47,9 +47,9 @@ class Progress:
         if quiet:
             return
         options = {"total": total, "desc": label or None, "unit": "", "leave": not self.live, "dynamic_ncols": True}
-        if not self.live:  # a line per tenth, never a timed redraw
+        if not self.live:  # a line per tenth, never a timed redraw, and no "0/N" line before any work
             options.update(file=_Lines(sys.stderr), miniters=max(1, total // 10), mininterval=0,
-                           maxinterval=math.inf, ascii=True)  # fmt: skip
+                           maxinterval=math.inf, ascii=True, delay=1e-9)  # fmt: skip
         else:
             options.update(file=sys.stderr)
         self._bar = tqdm(**options)
