@@ -61,6 +61,8 @@ def main():
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--batch-size", type=int, default=12)
     ap.add_argument("--every", type=int, default=100)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-cycle", action="store_true")
     ap.add_argument("--out", help="folder for the shards and the run (default: a temporary one)")
     ap.add_argument("--weight", action="append", default=[], metavar="TERM=W", help="override a loss weight")
@@ -70,7 +72,8 @@ def main():
     os.makedirs(folder, exist_ok=True)
     shards = args.shards or build_shards(folder, parse_range(args.structures))
     run_dir = os.path.join(folder, "run_nocycle" if args.no_cycle else "run_cycle")
-    options = Options(steps=0, batch_size=args.batch_size, eval_every=0, checkpoint_every=args.every)
+    options = Options(steps=0, batch_size=args.batch_size, lr=args.lr, seed=args.seed, eval_every=0,
+                      checkpoint_every=args.every)
     config = Config(cycle=not args.no_cycle)
     for item in args.weight:
         name, _, value = item.partition("=")
