@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -93,7 +94,7 @@ _ORPHANS = textwrap.dedent(
     from pipelines import executors
 
     def work(item):
-        print("worker", os.getpid(), flush=True)
+        os.write(1, f"worker {os.getpid()}\\n".encode())  # one write: two workers' lines cannot interleave
         time.sleep(120)
         return item
 
@@ -116,12 +117,15 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
     script.write_text(_ORPHANS)
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env)
-    workers = []
+    workers, other = [], []
     try:
         while len(workers) < 2:
             line = parent.stdout.readline()
-            assert line, "the parent ended before its workers started"
-            workers.append(int(line.split()[1]))
+            assert line, f"the parent ended before its workers started (it printed {other})"
+            found = re.findall(r"worker (\d+)", line)
+            workers += [int(pid) for pid in found]
+            if not found:  # anything else a library prints on the way
+                other.append(line.strip())
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait()
         deadline = time.monotonic() + 5
