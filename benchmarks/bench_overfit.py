@@ -1,19 +1,18 @@
 """Overfit: does DSG-Net decode each training shape to its own tree?
 
     python benchmarks/bench_overfit.py [--structures 0-3] [--steps 400] [--batch-size 12] \
-        [--no-cycle] [--every 100] [--out DIR]
+        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--out DIR]
 
 Builds SynChair shards of four structures x four geometries (12 train shapes), trains
 ``--steps`` steps on them, and every ``--every`` steps decodes every training shape from
 its codes' means *without teacher forcing* (``DSGNet.decode_trees``): the tree score HIS
 (0 = the shape's own tree) and the Chamfer distance (CD, x1e-3) to its registered parts,
-the number of shapes with HIS exactly 0 and the number of distinct decoded trees. The
+the number of shapes with HIS exactly 0 and each shape's decoded part count. The
 issue's target: HIS 0 for at least 11 of 12 and mean CD <= 1.5e-3, with and without the
 cycle, for any four structures.
 """
 
 import argparse
-import json
 import os
 import tempfile
 import time
@@ -42,16 +41,14 @@ def build_shards(folder, structures, variations=4):
 
 
 def decode_report(run_dir):
-    """Free decoding of every training shape: (HIS == 0 count, n, mean CD, mean HIS, distinct trees)."""
+    """Free decoding of every training shape: HIS == 0 count, n, mean CD, mean HIS, parts per shape."""
     run = load_run(run_dir)
     result = evaluate_reconstruction(run, split="train", with_emd=False, workers=1)
     rows = result.shapes
     exact = sum(r["his"] == 0 for r in rows)
     cds = [r["cd"] for r in rows if r["cd"] is not None]
-    trees = {json.dumps(r.get("parts")) + str(round(r["his"], 3)) for r in rows}
     return {"exact": exact, "n": len(rows), "cd": sum(cds) / max(1, len(cds)) if cds else None,
-            "his": sum(r["his"] for r in rows) / len(rows), "parts": [r["parts"] for r in rows],
-            "distinct": len(trees)}  # fmt: skip
+            "his": sum(r["his"] for r in rows) / len(rows), "parts": [r["parts"] for r in rows]}  # fmt: skip
 
 
 def main():
