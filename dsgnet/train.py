@@ -164,7 +164,7 @@ class Run:
     def decay_every(self):
         """Steps between learning-rate decays: ``lr_decay_epochs`` epochs, at least ``lr_decay_min_steps``."""
         o = self.options
-        steps_per_epoch = math.ceil(len(self.data) / max(1, min(o.batch_size, len(self.data))))
+        steps_per_epoch = math.ceil(len(self.data) / min(o.batch_size, len(self.data)))
         return max(o.lr_decay_min_steps, round(o.lr_decay_epochs * steps_per_epoch))
 
     def _make_optimizer(self):
@@ -213,9 +213,9 @@ class Run:
         seed = [o.seed, self.step, self.rank]
         batch = collate(items, o.vertex_parts // self.world, seed=seed, device=self.device)
         parts_only = self.step < o.part_vae_first
+        cycling = self.config.cycle and len(items) > 1 and not parts_only and self.step >= o.cycle_after
         pair = collate(pair_items(items), o.vertex_parts // self.world, seed=seed + [1], device=self.device) \
-            if self.config.cycle and len(items) > 1 and not parts_only and self.step >= o.cycle_after \
-            else None  # fmt: skip
+            if cycling else None  # fmt: skip
         noise, part_noise = self.noise(items)
         out = self.model(batch, pair, noise=noise, part_noise=part_noise, parts_only=parts_only)
         if not torch.isfinite(out["loss"]):
