@@ -86,10 +86,14 @@ def info(device, quiet):
 @click.option("--eval-every", default=50, show_default=True,
               help="Steps between held-out reconstruction checks (0: never).")
 @click.option("--time-limit", default=0.0, help="Stop (with a checkpoint) after this many minutes; 0: no limit.")
+@click.option("--cpu-time-limit", default=0.0,
+              help="Stop (with a checkpoint) after this many minutes of the process's CPU time, all threads "
+                   "together (a fair budget when runs share a machine); 0: no limit.")
 @click.option("--threads", default=0, help="Torch CPU threads (0: torch's default, all cores).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress and no summary.")
 def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, seed, device, resume, no_cycle, no_edges,
-          cycle_after, part_vae_first, vertex_parts, checkpoint_every, eval_every, time_limit, threads, quiet):
+          cycle_after, part_vae_first, vertex_parts, checkpoint_every, eval_every, time_limit, cpu_time_limit, threads,
+          quiet):
     """Train DSG-Net on the train split of SHARDS (from `acapkit preprocess`).
 
     Writes into OUT a checkpoint (every --checkpoint-every steps and at the end),
@@ -113,7 +117,7 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
                       weight_decay=weight_decay, part_vae_first=part_vae_first, cycle_after=cycle_after, seed=seed,
                       device=device,
                       vertex_parts=vertex_parts, checkpoint_every=checkpoint_every, eval_every=eval_every,
-                      time_limit=60.0 * time_limit)
+                      time_limit=60.0 * time_limit, cpu_time_limit=60.0 * cpu_time_limit)
     config = Config(cycle=not no_cycle, edges=not no_edges)
     init_distributed(device)
     try:

@@ -62,6 +62,8 @@ class Options:
     eval_shapes: int = 8
     split: str = "train"
     time_limit: float = 0.0  # seconds; > 0 stops (with a checkpoint) after the step that crosses it
+    # the same in CPU seconds of this process (all its threads): a fair budget on a shared machine
+    cpu_time_limit: float = 0.0
     part_vae_first: int = 0  # cascaded training (the supplement): this many steps of the part VAE alone
     # The cycle decodes C = (S_A, G_B); before the model reconstructs anything, C is noise
     # and its terms only slow the rest down (measured: docs/benchmarks.md, the overfit table)
@@ -251,7 +253,7 @@ class Run:
         o = self.options
         metrics = open(os.path.join(self.out, METRICS), "a") if self.rank == 0 else None
         board = tensorboard.open_board(self) if self.rank == 0 else None  # RUN/tensorboard/, if installed
-        start = time.monotonic()
+        start, cpu_start = time.monotonic(), time.process_time()
         try:
             while self.step < o.steps:
                 record = self.train_step()
@@ -265,7 +267,9 @@ class Run:
                     board.add(record)
                 if progress:
                     progress(record)
-                out_of_time = o.time_limit > 0 and _agree(time.monotonic() - start > o.time_limit, self.world)
+                over = (o.time_limit > 0 and time.monotonic() - start > o.time_limit) or (
+                    o.cpu_time_limit > 0 and time.process_time() - cpu_start > o.cpu_time_limit)
+                out_of_time = (o.time_limit > 0 or o.cpu_time_limit > 0) and _agree(over, self.world)
                 if self.step % o.checkpoint_every == 0 or self.step == o.steps or out_of_time:
                     self.save()
                 if out_of_time:

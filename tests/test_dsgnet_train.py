@@ -166,3 +166,15 @@ def test_cli_ablation_switches(synchair_shards, tmp_path, flag):
     rec = read_metrics(os.path.join(out, "metrics.jsonl"))[0]
     assert ("cycle_code" in rec) == (flag != "--no-cycle")
     assert (rec["edges"] > 0) == (flag != "--no-edges")
+
+
+def test_cli_cpu_time_limit_stops_with_a_checkpoint(synchair_shards, tmp_path):
+    out = str(tmp_path / "run")
+    # 0.001 minutes of CPU: crossed by the first step, so the run stops there, not at --steps
+    res = CliRunner().invoke(main, ["train", synchair_shards, "--out", out, "--steps", "50", "--batch-size", "2",
+                                    "--eval-every", "0", "--no-cycle", "--cpu-time-limit", "0.001"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "time limit reached after step 1" in res.output
+    assert [r["step"] for r in read_metrics(os.path.join(out, "metrics.jsonl"))] == [1]
+    assert os.path.exists(os.path.join(out, "checkpoint.pt"))
+    assert json.load(open(os.path.join(out, "config.json")))["options"]["cpu_time_limit"] == pytest.approx(0.06)
