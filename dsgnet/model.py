@@ -336,6 +336,25 @@ class DSGNet(nn.Module):
         s_root, g_root = self.encode(batch)
         return self.struct_sampler.mean(s_root), self.geom_sampler.mean(g_root)
 
+    @torch.no_grad()
+    def calibrate_latent_norm(self, batches):
+        """Set the samplers' :class:`~dsgnet.modules.LatentNorm` statistics to the exact
+        moments of the code means over ``batches`` (TreeBatch iterable), as precise BN does.
+
+        Training keeps running averages, which trail the weights: on an overfit run the
+        codes they normalise decoded 8 of 12 trees exactly, the exact moments 10 of 12
+        (docs/dsgnet.md, "Why every tree came out the same").
+        """
+        samplers = [s for s in (self.struct_sampler, self.geom_sampler) if s.norm is not None]
+        rows = {s: [] for s in samplers}
+        for batch in batches if samplers else ():
+            for sampler, root in zip((self.struct_sampler, self.geom_sampler), self.encode(batch)):
+                if sampler in rows:
+                    rows[sampler].append(sampler.mu(root))
+        for sampler, mu in rows.items():
+            if mu:
+                sampler.norm.set_statistics(torch.cat(mu))
+
     # -- the cycle ---------------------------------------------------------------------
 
     def decode_geometry_along(self, batch, trace, z_g):

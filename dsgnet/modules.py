@@ -418,6 +418,14 @@ class LatentNorm(nn.Module):
             mean, var = self.running_mean, self.running_var
         return (x - mean) * torch.rsqrt(var + self.eps)
 
+    @torch.no_grad()
+    def set_statistics(self, x):
+        """Make the running statistics the exact moments of the rows of ``x`` ``(N, latent)``."""
+        x64 = x.double()
+        mean = x64.mean(0)
+        self.running_mean.copy_(mean)
+        self.running_var.copy_((x64 - mean).pow(2).mean(0))
+
 
 def _world():
     dist = torch.distributed

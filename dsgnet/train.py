@@ -68,6 +68,9 @@ class Options:
     # The cycle decodes C = (S_A, G_B); before the model reconstructs anything, C is noise
     # and its terms only slow the rest down (measured: docs/benchmarks.md, the overfit table)
     cycle_after: int = 200
+    # Training shapes (a seeded sample, all when fewer) over which each checkpoint's code
+    # statistics are computed exactly (DSGNet.calibrate_latent_norm)
+    calibration_shapes: int = 512
 
 
 def batch_indices(n, batch_size, step, seed):
@@ -177,9 +180,21 @@ class Run:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda step: max(floor, o.lr_decay ** (step // every)))
 
+    def calibrate(self):
+        """Exact code statistics over :attr:`calibration_ids`, for the checkpoint's inference."""
+        ids = self.calibration_ids
+        chunks = (ids[k : k + 32] for k in range(0, len(ids), 32))
+        self.model.calibrate_latent_norm(collate([self.data[i] for i in c], None, device=self.device) for c in chunks)
+
+    @property
+    def calibration_ids(self):
+        n, size = len(self.data), self.options.calibration_shapes
+        return list(range(n)) if n <= size else sorted(np.random.default_rng(self.options.seed).permutation(n)[:size])
+
     def save(self):
         if self.rank != 0:
             return
+        self.calibrate()
         state = {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                  "scheduler": self.scheduler.state_dict(), "step": self.step,
                  "config": self.config.to_json(), "labels": self.data.vocab.labels,

@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from dsgnet.cli import main
 from dsgnet.data import collate
 from dsgnet.model import Config
+from dsgnet.runs import load_run
 from dsgnet.train import Options, Run, batch_indices, read_metrics
 
 FAST = dict(batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8, cycle_after=1)
@@ -125,16 +126,19 @@ def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
     single = Run(synchair_shards, tmp_path / "one", options, small(cycle=False), log=lambda *_: None)
     single.train()
     np.testing.assert_allclose(losses(tmp_path / "ddp"), losses(tmp_path / "one"), rtol=1e-5)
-    compared = []
+    compared, off = 0, 0
     for a, b in zip(params, single.model.parameters()):
         # Adam moves an entry by ~1e-3 a step whatever its gradient's size, so entries whose
         # gradient is zero but for rounding (the batch-normalised codes are blind to a shift
-        # common to all roots: the root label's weights) move in a direction rounding picks
+        # common to all roots: the root label's weights) move in a direction rounding picks;
+        # so do a handful whose gradient is small and changes sign between steps
         rms = single.optimizer.state[b]["exp_avg_sq"].sqrt().numpy()
         real = rms > 1e-6 * rms.max()
-        np.testing.assert_allclose(a[real], b.detach().numpy()[real], rtol=0, atol=1e-4)  # Adam: 3e-3 per 3 steps
-        compared.append(real.mean())
-    assert np.mean(compared) > 0.9
+        diff = np.abs(a - b.detach().numpy())
+        assert diff.max() <= 2 * 3 * 1e-3 + 1e-6  # never more than Adam's three steps apart
+        compared, off = compared + real.sum(), off + (diff[real] > 1e-4).sum()
+    total = sum(p.numel() for p in single.model.parameters())
+    assert compared > 0.9 * total and off <= 1e-4 * compared, (off, compared)
 
 
 def test_cli_train_writes_the_run_and_refuses_to_overwrite(synchair_shards, tmp_path):
@@ -178,3 +182,18 @@ def test_cli_cpu_time_limit_stops_with_a_checkpoint(synchair_shards, tmp_path):
     assert [r["step"] for r in read_metrics(os.path.join(out, "metrics.jsonl"))] == [1]
     assert os.path.exists(os.path.join(out, "checkpoint.pt"))
     assert json.load(open(os.path.join(out, "config.json")))["options"]["cpu_time_limit"] == pytest.approx(0.06)
+
+
+def test_checkpoint_holds_the_exact_code_statistics(synchair_shards, tmp_path):
+    # The running averages trail the weights (3 steps at momentum 0.1 leave them near
+    # their start); the checkpoint's must be the training codes' own moments.
+    options = Options(steps=3, batch_size=2, eval_every=0, checkpoint_every=3, vertex_parts=4)
+    run = Run(synchair_shards, tmp_path / "r", options, small(cycle=False), log=lambda *_: None)
+    run.train()
+    model = load_run(tmp_path / "r").model
+    with torch.no_grad():
+        roots = model.encode(collate([run.data[i] for i in range(len(run.data))]))
+    for sampler, root in zip((model.struct_sampler, model.geom_sampler), roots):
+        mu = sampler.mu(root).double()
+        assert torch.allclose(sampler.norm.running_mean.double(), mu.mean(0), rtol=1e-4, atol=1e-6)
+        assert torch.allclose(sampler.norm.running_var.double(), mu.var(0, unbiased=False), rtol=1e-3, atol=1e-9)
