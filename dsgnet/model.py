@@ -345,15 +345,16 @@ class DSGNet(nn.Module):
         codes they normalise decoded 8 of 12 trees exactly, the exact moments 10 of 12
         (docs/dsgnet.md, "Why every tree came out the same").
         """
-        samplers = [s for s in (self.struct_sampler, self.geom_sampler) if s.norm is not None]
-        rows = {s: [] for s in samplers}
-        for batch in batches if samplers else ():
-            for sampler, root in zip((self.struct_sampler, self.geom_sampler), self.encode(batch)):
-                if sampler in rows:
-                    rows[sampler].append(sampler.mu(root))
-        for sampler, mu in rows.items():
-            if mu:
-                sampler.norm.set_statistics(torch.cat(mu))
+        samplers = (self.struct_sampler, self.geom_sampler)
+        if all(s.norm is None for s in samplers):
+            return
+        means = ([], [])
+        for batch in batches:
+            for rows, sampler, root in zip(means, samplers, self.encode(batch)):
+                rows.append(sampler.mu(root))
+        for sampler, rows in zip(samplers, means):
+            if sampler.norm is not None and rows:
+                sampler.norm.set_statistics(torch.cat(rows))
 
     # -- the cycle ---------------------------------------------------------------------
 
