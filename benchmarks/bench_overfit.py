@@ -7,7 +7,9 @@ Builds SynChair shards of four structures x four geometries (12 train shapes), t
 ``--steps`` steps on them, and every ``--every`` steps decodes every training shape from
 its codes' means *without teacher forcing* (``DSGNet.decode_trees``): the tree score HIS
 (0 = the shape's own tree) and the Chamfer distance (CD, x1e-3) to its registered parts,
-the number of shapes with HIS exactly 0 and each shape's decoded part count. The
+the number of shapes with HIS exactly 0 and each shape's decoded part count, and the same
+for 24 mixes of two training shapes (the structure of A, the geometry of B; scored against
+the generator's shape of that structure and geometry). The
 issue's target: HIS 0 for at least 11 of 12 and mean CD <= 1.5e-3, with and without the
 cycle, for any four structures.
 """
@@ -20,7 +22,7 @@ import time
 import torch
 
 from acapkit import synchair
-from dsgnet.evaluate import evaluate_reconstruction
+from dsgnet.evaluate import evaluate_mix, evaluate_reconstruction
 from dsgnet.model import Config
 from dsgnet.runs import load_run
 from dsgnet.train import Options, Run
@@ -51,6 +53,15 @@ def decode_report(run_dir):
             "his": sum(r["his"] for r in rows) / len(rows), "parts": [r["parts"] for r in rows]}  # fmt: skip
 
 
+def mix_report(run_dir, pairs=24):
+    """Disentanglement on the training shapes: ``(S_A, G_B)`` for pairs of other structure and
+    other geometry, decoded against the generator's (structure A, geometry B)."""
+    result = evaluate_mix(load_run(run_dir), pairs=pairs, split="train", with_emd=False, workers=1)
+    rows = result.shapes
+    return {"exact": sum(r["his"] == 0 for r in rows), "n": len(rows),
+            "cd": sum(r["cd"] for r in rows) / len(rows)}  # fmt: skip
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--structures", default="0-3", help="SynChair structures, e.g. 0-3 or 10-13")
@@ -79,7 +90,8 @@ def main():
         name, _, value = item.partition("=")
         setattr(config, name, type(getattr(config, name))(float(value)))
     print(f"shards {shards}; run {run_dir}; cycle {'off' if args.no_cycle else 'on'}")
-    print(f"{'step':>5} {'s':>6} {'loss':>9} {'HIS=0':>6} {'HIS':>6} {'CD x1e-3':>9}  parts per shape")
+    print(f"{'step':>5} {'s':>6} {'loss':>9} {'HIS=0':>6} {'HIS':>6} {'CD x1e-3':>9} {'mix HIS=0':>9} "
+          f"{'mix CD':>7}  parts per shape")  # fmt: skip
     t0, resume = time.perf_counter(), False
     for stop in range(args.every, args.steps + 1, args.every):
         options.steps = stop
@@ -88,10 +100,12 @@ def main():
         resume = True
         seconds = time.perf_counter() - t0
         rep = decode_report(run_dir)
+        mix = mix_report(run_dir)
         cd = "-" if rep["cd"] is None else f"{rep['cd'] * 1e3:.3f}"
         print(f"{stop:>5} {seconds:>6.0f} {records[-1]['loss']:>9.3f} {rep['exact']:>3}/{rep['n']:<2} "
-              f"{rep['his']:>6.3f} {cd:>9}  {rep['parts']}", flush=True)  # fmt: skip
-    print("target: HIS = 0 for >= 11 of 12, mean CD <= 1.5 x1e-3")
+              f"{rep['his']:>6.3f} {cd:>9} {mix['exact']:>6}/{mix['n']:<2} {mix['cd'] * 1e3:>7.3f}  {rep['parts']}",
+              flush=True)  # fmt: skip
+    print("target: HIS = 0 for >= 11 of 12, mean CD <= 1.5 x1e-3 (mix: the structure of A with the geometry of B)")
 
 
 if __name__ == "__main__":

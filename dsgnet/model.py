@@ -62,6 +62,8 @@ LOSS_WEIGHTS = {
 
 #: The per-shape reconstruction terms (those a decode produces).
 RECON_TERMS = ("box", "exists", "label", "leaf", "edges", "sym", "adj", "geometry", "vertex")
+#: Those of them that score the parts' meshes.
+GEOMETRY_TERMS = ("geometry", "vertex")
 
 #: The conditional part VAE's own terms (the paper's Eq. 1), summed over a shape's parts.
 PART_TERMS = ("part_recon", "kl_p")
@@ -85,6 +87,10 @@ class Config:
     # Scale of the gradient the geometry terms send into the structure features through the
     # part VAE's condition (0: none); see docs/dsgnet.md, "Why every tree came out the same".
     structure_grad_geometry: float = 0.0
+    # Dec_RvG's slots are told the structure decoder's existence and label of each slot (the
+    # paper, section 3.3). Off: measured, it mixed better without the cycle and made the
+    # trees less stable (docs/dsgnet.md, "The cycle's reconstructions")
+    slot_labels: bool = False
     weights: dict = field(default_factory=lambda: dict(LOSS_WEIGHTS))
 
     def to_json(self):
@@ -137,7 +143,8 @@ class DSGNet(nn.Module):
         self.struct_root = nn.Linear(c.latent, c.feat)
         self.geom_root = nn.Linear(c.latent, c.feat)
         self.struct_decoder = ChildDecoder(c.feat, c.hidden, K, c.iterations, len(EDGE_TYPES), n_labels)
-        self.geom_decoder = ChildDecoder(c.feat, c.hidden, K, c.iterations, len(EDGE_TYPES))
+        slot_context = n_labels + 1 if c.slot_labels else 0
+        self.geom_decoder = ChildDecoder(c.feat, c.hidden, K, c.iterations, len(EDGE_TYPES), context=slot_context)
         self.box_head = BoxHead(c.feat, c.hidden)
         self.acap = ACAPDecoder()
 
@@ -249,7 +256,7 @@ class DSGNet(nn.Module):
             crank = batch.rank[child]
             parent_rows = lo + inner
             sd = self.struct_decoder(fs[inner], use_edges=self.config.edges)
-            gd = self.geom_decoder(fg[inner], edges=sd["edge_list"])
+            gd = self.decode_geometry_slots(fg[inner], sd, batch.label[lo + inner])
             pts = box_points(self.box_head(gd["children"], sd["children"]))  # (n, K, 26, 3)
             cost = point_chamfer(pts[cpos].detach(), gt_points[child][:, None])  # (nc, K)
             slot = match_children(cost, cpos)
@@ -257,7 +264,8 @@ class DSGNet(nn.Module):
             leaf_inputs.append(level.pop("leaf_inputs"))
             for name, (values, shapes) in level.items():
                 add(name, values, shapes)
-            trace.append({"inner": inner, "cpos": cpos, "slot": slot, "sd": sd, "clo": clo, "chi": chi})
+            trace.append({"inner": inner, "cpos": cpos, "slot": slot, "sd": sd, "clo": clo, "chi": chi,
+                          "labels": batch.label[lo + inner]})  # fmt: skip
             fs, fg = _pick(sd["children"], cpos, slot), _pick(gd["children"], cpos, slot)
         # every leaf's geometry in one Dec_PG call, in part order: it lines up with the batch's features
         X, c = self.decode_leaf_geometry(*_in_part_order(leaf_inputs))
@@ -268,6 +276,18 @@ class DSGNet(nn.Module):
             v = self.acap(self.denormalize(X.index_select(1, sel).transpose(0, 1)), c[sel])
             add("vertex", (v - batch.vertices[sel]).pow(2).sum(-1).mean(-1), shapes[sel])
         return {name: terms[name] for name in RECON_TERMS}, trace
+
+    def decode_geometry_slots(self, fg, sd, parent_labels):
+        """Dec_RvG of parents' geometry features ``(n, feat)``, given what the structure
+        decoder ``sd`` made of the same parents (labels ``(n,)``): their predicted relations
+        and, with ``config.slot_labels``, each slot's existence and allowed-label
+        probabilities (detached: the geometry terms do not train the structure's logits)."""
+        context = None
+        if self.config.slot_labels:
+            allowed = self.allowed[parent_labels][:, None]  # (n, 1, n_labels)
+            labels = torch.softmax(_masked_labels(sd["labels"], allowed), dim=-1)
+            context = torch.cat([torch.sigmoid(sd["exists"])[..., None], labels], dim=-1).detach()
+        return self.geom_decoder(fg, edges=sd["edge_list"], context=context)
 
     def decode_leaf_geometry(self, geometry, structure):
         """Dec_PG: ``(n, feat), (n, feat) -> (V, n, 9)`` normalised vertex-major features, ``(n, 3)`` centres."""
@@ -309,7 +329,7 @@ class DSGNet(nn.Module):
                 "part": None}  # fmt: skip
         if not leaf and depth < max_depth and len(parts) < max_parts:
             sd = self.struct_decoder(fs, use_edges=self.config.edges)
-            gd = self.geom_decoder(fg, edges=sd["edge_list"])
+            gd = self.decode_geometry_slots(fg, sd, torch.tensor([label], device=fg.device))
             alive = torch.nonzero(sd["exists"][0] > 0)[:, 0].tolist()
             labels = _masked_labels(sd["labels"][0], self.allowed[label]).argmax(-1)
             for k in alive:
@@ -367,7 +387,7 @@ class DSGNet(nn.Module):
         leaf_inputs = []
         for tr in trace:
             sd, cpos, slot = tr["sd"], tr["cpos"], tr["slot"]
-            gd = self.geom_decoder(fg[tr["inner"]], edges=sd["edge_list"])
+            gd = self.decode_geometry_slots(fg[tr["inner"]], sd, tr["labels"])
             child = torch.arange(tr["clo"], tr["chi"], device=cpos.device)
             leaf_inputs.append(_leaf_inputs(batch, gd, sd, child, cpos, slot))
             fg = _pick(gd["children"], cpos, slot)
@@ -464,8 +484,12 @@ class DSGNet(nn.Module):
         code = (s_c - mu_s.detach()).pow(2).sum(-1) + (g_c - mu_g[perm].detach()).pow(2).sum(-1)
         pair_terms, _ = self.decode(pair_batch, torch.cat([s_c, z_s[perm]]), torch.cat([z_g, g_c]))
         w = self.config.weights
-        recon = sum(w[name] * pair_terms[name] for name in RECON_TERMS if name in pair_terms)
-        return {"cycle_code": code, "cycle_recon": 0.5 * (recon[:B] + recon[B:])}
+        # B' = (S_B, G_C) is scored in full. A' = (S_C, G_A) only on its geometry: its tree comes
+        # from S_C, which is not yet S_A, and fitting the structure decoder to it blurred A's
+        # tree (docs/dsgnet.md, "The cycle's reconstructions")
+        b_recon = sum(w[name] * pair_terms[name][B:] for name in RECON_TERMS)
+        a_recon = sum(w[name] * pair_terms[name][:B] for name in GEOMETRY_TERMS)
+        return {"cycle_code": code, "cycle_recon": 0.5 * (a_recon + b_recon)}
 
 
 # -- helpers shared with the reference path -------------------------------------------------

@@ -305,16 +305,20 @@ class ChildDecoder(nn.Module):
     pass along the predicted relations. Without (the geometry decoder), messages pass
     along the relations it is given.
 
-    ``forward(parent (n, feat), edges=None (E, 3) long directed over the n * K slot rows)``
-    returns a dict with ``children (n, K, feat)`` and, for the structure decoder,
+    ``context`` (width ``context``): what each slot gets to know besides the parent's
+    feature; the geometry decoder is told what the structure decoder made of each slot.
+
+    ``forward(parent (n, feat), edges=None (E, 3) long directed over the n * K slot rows,
+    context=None (n, K, context))`` returns a dict with ``children (n, K, feat)`` and, for the structure decoder,
     ``exists (n, K)``, ``labels (n, K, n_labels)``, ``leaf (n, K)``,
     ``edges (n, K, K, n_types)`` logits and ``edge_list`` (the directed edges used).
     """
 
-    def __init__(self, feat, hidden, max_children=10, iterations=2, n_types=4, n_labels=None):
+    def __init__(self, feat, hidden, max_children=10, iterations=2, n_types=4, n_labels=None, context=0):
         super().__init__()
         self.K, self.hidden = max_children, hidden
         self.slots = nn.Linear(feat, hidden * max_children)
+        self.context = nn.Linear(context, hidden) if context else None
         self.edge_ops = nn.ModuleList(nn.Linear(2 * hidden + n_types, hidden) for _ in range(iterations))
         self.child = nn.Linear(hidden * (iterations + 1), feat)
         self.structure = n_labels is not None
@@ -325,9 +329,12 @@ class ChildDecoder(nn.Module):
             self.labels = nn.Linear(feat, n_labels)
             self.leaf = nn.Linear(feat, 1)
 
-    def forward(self, parent, edges=None, use_edges=True):
+    def forward(self, parent, edges=None, use_edges=True, context=None):
         n, K = parent.shape[0], self.K
-        h = act(self.slots(parent)).reshape(n, K, self.hidden)
+        h = self.slots(parent).reshape(n, K, self.hidden)
+        if self.context is not None:
+            h = h + self.context(context)
+        h = act(h)
         out = {}
         if self.structure:
             out["exists"] = self.exists(h)[..., 0]

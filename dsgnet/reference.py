@@ -80,7 +80,7 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
     def visit(i, fs, fg):
         kids = shape.children[i]
         sd = model.struct_decoder(fs, use_edges=model.config.edges)
-        gd = model.geom_decoder(fg, edges=sd["edge_list"])
+        gd = model.decode_geometry_slots(fg, sd, shape.label[i : i + 1])
         pts = box_points(model.box_head(gd["children"], sd["children"]))[0]  # (K, 26, 3)
         cost = point_chamfer(pts[None].detach(), gt_points[kids][:, None])  # (n, K)
         slot = match_children(cost, torch.zeros(len(kids), dtype=torch.long))

@@ -120,14 +120,16 @@ def test_cycle_mixes_the_structure_of_a_with_the_geometry_of_b(data):
     ``cycle_code`` of pair (A, B) decodes ``C = (S_A, G_B)``: it must depend on S_A and
     G_B and on nothing else (it fails if G_A stands in for G_B, S_B for S_A, or the pair
     permutation is the identity). ``cycle_recon`` decodes ``A' = (S_C, G_A)`` and
-    ``B' = (S_B, G_C)``, so it reads both codes of both shapes.
+    ``B' = (S_B, G_C)``: it reads both geometry codes and S_B; A' is scored on its geometry
+    alone, which sends no gradient into structure features, so S_C, hence S_A, is not read
+    (A''s tree comes from S_C, not yet S_A: its structure terms would fit the decoder to it).
     """
     model = make_model(data).eval()  # running statistics in LatentNorm: each code read on its own
     items = [data[i] for i in range(3)]
     dz_s, dz_g = _cycle_gradients(model, items, "cycle_code")
     assert _touched(dz_s) == [0] and _touched(dz_g) == [1]
     dz_s, dz_g = _cycle_gradients(model, items, "cycle_recon")
-    assert _touched(dz_s) == [0, 1] and _touched(dz_g) == [0, 1]
+    assert _touched(dz_s) == [1] and _touched(dz_g) == [0, 1]
 
 
 def test_part_vae_first_stage_trains_the_part_vae_alone(data):
@@ -313,3 +315,20 @@ def test_too_many_children_and_unknown_labels_are_refused(data):
     rec.tree = {**open_shards(data.path).get(data.ids[0], features=False, vertices=False).tree, "label": "sofa"}
     with pytest.raises(InputError, match="labels outside the semantics"):
         shape_item(rec, data.vocab)
+
+
+@pytest.mark.parametrize("slot_labels", [True, False])
+def test_geometry_slots_know_what_the_structure_decoder_made_of_them(data, slot_labels):
+    """Dec_RvG reads each slot's existence and label from Dec_RvS (config.slot_labels), so one
+    geometry code decodes by part kind: other structure predictions, other geometry slots."""
+    model = make_model(data, feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(4, 2),
+                       slot_labels=slot_labels)  # fmt: skip
+    fs, fg = torch.randn(1, 32), torch.randn(1, 32)
+    root = torch.tensor([int(data[0].label[0])])
+    sd = model.struct_decoder(fs)
+    swapped = dict(sd, labels=sd["labels"].roll(1, dims=1), exists=-sd["exists"], edge_list=sd["edge_list"][:0])
+    same = dict(sd, edge_list=sd["edge_list"][:0])
+    a = model.decode_geometry_slots(fg, same, root)["children"]
+    b = model.decode_geometry_slots(fg, swapped, root)["children"]
+    assert torch.equal(a, b) != slot_labels
+
