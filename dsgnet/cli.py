@@ -157,11 +157,11 @@ def _train_summary(records, out, seconds, steps_run):
     window = records[-min(20, len(records)):]
     rate = sum(r["shapes_per_s"] for r in window) / len(window)
     click.echo(f"{steps_run} steps in {seconds:.0f} s, {rate:.1f} shapes/s (last {len(window)} steps)")
-    first = records[0]
     click.echo(f"{'term':<14}{'first':>12}{'last':>12}")
     for key in ("loss", "geometry", "vertex", "part_recon", "box", "exists", "label", "edges", "cycle_code",
                 "cycle_recon"):
-        if key in last:
+        if key in last:  # the cycle's terms start at --cycle-after: "first" is their first step
+            first = next(r for r in records if key in r)
             click.echo(f"{key:<14}{first[key]:>12.4g}{last[key]:>12.4g}")
     ev = [r for r in records if "eval_vertex_rms" in r]
     if ev:

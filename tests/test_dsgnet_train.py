@@ -144,10 +144,11 @@ def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
 def test_cli_train_writes_the_run_and_refuses_to_overwrite(synchair_shards, tmp_path):
     out = str(tmp_path / "run")
     args = ["train", synchair_shards, "--out", out, "--steps", "2", "--batch-size", "2", "--eval-every", "2",
-            "--cycle-after", "0"]
+            "--cycle-after", "1"]
     res = CliRunner().invoke(main, args)
     assert res.exit_code == 0, res.output
     assert "shapes/s" in res.output and "held-out RMS vertex error" in res.output
+    assert "cycle_code" in res.output  # the summary of a run the cycle joined halfway
     records = read_metrics(os.path.join(out, "metrics.jsonl"))
     assert [r["step"] for r in records] == [1, 2] and all(np.isfinite(r["loss"]) for r in records)
     assert {"geometry", "vertex", "cycle_code", "kl_s", "eval_vertex_rms"} <= set(records[-1])
