@@ -264,8 +264,7 @@ class DSGNet(nn.Module):
             leaf_inputs.append(level.pop("leaf_inputs"))
             for name, (values, shapes) in level.items():
                 add(name, values, shapes)
-            trace.append({"inner": inner, "cpos": cpos, "slot": slot, "sd": sd, "clo": clo, "chi": chi,
-                          "labels": batch.label[lo + inner]})  # fmt: skip
+            trace.append({"inner": inner, "cpos": cpos, "slot": slot, "sd": sd, "clo": clo, "chi": chi})
             fs, fg = _pick(sd["children"], cpos, slot), _pick(gd["children"], cpos, slot)
         # every leaf's geometry in one Dec_PG call, in part order: it lines up with the batch's features
         X, c = self.decode_leaf_geometry(*_in_part_order(leaf_inputs))
@@ -385,9 +384,9 @@ class DSGNet(nn.Module):
         """
         fg = act(self.geom_root(z_g))
         leaf_inputs = []
-        for tr in trace:
+        for (lo, _hi), tr in zip(batch.levels, trace):
             sd, cpos, slot = tr["sd"], tr["cpos"], tr["slot"]
-            gd = self.decode_geometry_slots(fg[tr["inner"]], sd, tr["labels"])
+            gd = self.decode_geometry_slots(fg[tr["inner"]], sd, batch.label[lo + tr["inner"]])
             child = torch.arange(tr["clo"], tr["chi"], device=cpos.device)
             leaf_inputs.append(_leaf_inputs(batch, gd, sd, child, cpos, slot))
             fg = _pick(gd["children"], cpos, slot)

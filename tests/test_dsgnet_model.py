@@ -331,4 +331,3 @@ def test_geometry_slots_know_what_the_structure_decoder_made_of_them(data, slot_
     a = model.decode_geometry_slots(fg, same, root)["children"]
     b = model.decode_geometry_slots(fg, swapped, root)["children"]
     assert torch.equal(a, b) != slot_labels
-
