@@ -215,22 +215,23 @@ class ACAPReference:
         p[1:] = self.solve_pinned(b[1:])
         return p
 
-    def solve_pinned(self, b, backend="auto"):
+    def solve_pinned(self, b, backend="auto", out=None):
         """Solve the pinned system (rows and columns 1..n-1): ``(n-1, c) -> (n-1, c)`` float64.
 
         ``backend``: ``"cholesky"`` (:attr:`cholesky`, every column in one call),
         ``"superlu"`` (:attr:`solver`, a few columns per call: SuperLU's multi-column
         solve slows down sharply past 4) or ``"auto"`` (Cholesky where installed).
+        ``out``: a C-contiguous float64 ``(n-1, c)`` array to write the solution into.
         """
         b = np.ascontiguousarray(b, dtype=np.float64)
+        if out is None:
+            out = np.empty_like(b)
         chol = self.cholesky if backend in ("auto", "cholesky") else None
         if backend == "cholesky" and chol is None:
             raise RuntimeError("cholespy is not installed (pip install cholespy)")
         if chol is not None:
-            out = np.empty_like(b)
             chol.solve(b, out)
             return out
-        out = np.empty(b.shape)
         for lo in range(0, b.shape[1], SOLVE_COLUMNS):
             out[:, lo : lo + SOLVE_COLUMNS] = self.solver.solve(np.asfortranarray(b[:, lo : lo + SOLVE_COLUMNS]))
         return out
@@ -244,15 +245,16 @@ class ACAPReference:
 
         Returns
         -------
-        p : (n, 3 k) float   column ``x k + s`` is coordinate ``x`` of part ``s``
+        p : (n, 3 k) float   column ``3 s + x`` is coordinate ``x`` of part ``s``
         """
         k, n = features.shape[:2]
-        f = np.ascontiguousarray(np.transpose(features, (2, 0, 1)), dtype=np.float64)  # (9, k, n)
+        f = np.empty((9, k, n))
+        f[...] = np.transpose(features, (2, 0, 1))  # one strided pass, cast included
         T = gradients_by_entry(f).reshape(3 * k, 3 * n)
-        b = self.rhs_blocks @ T.T  # (n, 3k), columns (x, part)
+        b = self.rhs_blocks @ T.T  # (n, 3k), columns (part, x)
         p = np.empty((n, 3 * k))
         p[0] = 0.0
-        p[1:] = self.solve_pinned(b[1:])
+        self.solve_pinned(b[1:], out=p[1:])
         return p
 
 
@@ -511,17 +513,19 @@ _STRETCH = [3, 4, 5, 4, 6, 7, 5, 7, 8]
 
 
 def gradients_by_entry(channels):
-    """``T = exp(K) S`` laid out for the batched decode: ``(9, k, n) -> (3, k, 3, n)``.
+    """``T = exp(K) S`` laid out for the batched decode: ``(9, k, n) -> (k, 3, 3, n)``.
 
     ``channels[c, s, v]`` is feature channel ``c`` of vertex ``v`` of part ``s``; the
-    result's ``[x, s, y, v]`` is ``T[x, y]`` of that vertex, so that the transpose of
-    ``reshape(3 k, 3 n)`` is the right operand of :attr:`ACAPReference.rhs_blocks`
-    (the vertex index stays innermost: a strided write with short rows was 4x slower).
+    result's ``[s, x, y, v]`` is ``T[x, y]`` of that vertex, so that the transpose of
+    ``reshape(3 k, 3 n)`` is the right operand of :attr:`ACAPReference.rhs_blocks` and
+    the right-hand sides come out with columns ``(part, x)``, the order of the decoded
+    ``(k, n, 3)`` positions (the vertex index stays innermost: a strided write with
+    short rows was 4x slower).
     """
     k, n = channels.shape[1:]
-    out = np.empty((3, k, 3, n))
+    out = np.empty((k, 3, 3, n))
     S = channels[_STRETCH].reshape(3, 3, k, n)
-    np.einsum("xz...,zy...->xy...", _rotation_entries(channels), S, out=out.transpose(0, 2, 1, 3))
+    np.einsum("xz...,zy...->xy...", _rotation_entries(channels), S, out=out.transpose(1, 2, 0, 3))
     return out
 
 
@@ -691,17 +695,20 @@ def decode(features, reference=None, center=None, chunk=4):
     n = len(ref.vertices)
     if f.ndim != 3 or f.shape[1:] != (n, N_CHANNELS):
         raise InputError("features", f"expected (k, {n}, 9) for this reference, got {np.shape(features)}")
-    if not np.isfinite(f).all():
-        raise InputError("features", "contain NaN or infinite values")
     if center is None:
         centers = np.broadcast_to(ref.vertices.mean(axis=0), (len(f), 3))
     else:
         centers = np.broadcast_to(np.asarray(center, dtype=np.float64).reshape(-1, 3), (len(f), 3))
     out = np.empty((len(f), n, 3))
+    mean = np.full(n, 1.0 / n)
     for lo in range(0, len(f), chunk):
-        p = ref.decode_columns(f[lo : lo + chunk])
-        p += centers[lo : lo + chunk].T.ravel() - p.mean(axis=0)
-        out[lo : lo + chunk] = p.reshape(n, 3, -1).transpose(2, 0, 1)
+        part = f[lo : lo + chunk]
+        if not np.isfinite(part).all():  # chunk by chunk, while it is in cache
+            raise InputError("features", "contain NaN or infinite values")
+        k = len(part)
+        p = ref.decode_columns(part).reshape(n, k, 3)  # [vertex, part, x]
+        shift = centers[lo : lo + k] - (mean @ p.reshape(n, 3 * k)).reshape(k, 3)  # a BLAS product, not a strided mean
+        np.add(p.transpose(1, 0, 2), shift[:, None, :], out=out[lo : lo + k])
     return out[0] if single else out
 
 

@@ -58,6 +58,37 @@ def decode_superlu(ref, features, chunk=8):
     return out
 
 
+def decode_torch_before(decoder, features):
+    """Baseline: the torch decode before entry-by-entry gradients (one broadcast
+    ``(3, 3, 3, B, n)`` product for ``T = R S``, rows (x, part), the pinned rows
+    concatenated back), chunks of ``decoder.chunk`` parts; same result."""
+    import torch
+
+    from dsgnet.acap_torch import _STRETCH
+
+    out = []
+    for lo in range(0, len(features), decoder.chunk):
+        x = features[lo : lo + decoder.chunk]
+        B, n = x.shape[:2]
+        f = x.permute(2, 0, 1).contiguous()
+        wx, wy, wz = -f[2], f[1], -f[0]
+        t = torch.sqrt(wx * wx + wy * wy + wz * wz + 1e-24)
+        s = torch.sin(0.5 * t)
+        a, b, c = 2.0 * s * torch.cos(0.5 * t) / t, 2.0 * (s / t) ** 2, 1.0 - 2.0 * s * s
+        bx, by, bz = b * wx, b * wy, b * wz
+        bxy, bxz, byz = bx * wy, bx * wz, by * wz
+        ax, ay, az = a * wx, a * wy, a * wz
+        R = torch.stack([c + bx * wx, bxy - az, bxz + ay, bxy + az, c + by * wy, byz - ax, bxz - ay, byz + ax,
+                         c + bz * wz]).reshape((3, 3) + f.shape[1:])  # fmt: skip
+        T = (R[:, :, None] * f[_STRETCH].reshape((3, 3) + f.shape[1:])[None]).sum(1)
+        T = T.permute(0, 2, 1, 3).reshape(3 * B, 3 * n)
+        rhs = torch.from_numpy(decoder.reference.rhs_blocks.astype(np.float64) @ T.double().T.numpy())
+        p = torch.cat([torch.zeros_like(rhs[:1]), torch.from_numpy(decoder.reference.solve_pinned(rhs[1:].numpy()))])
+        p = (p - p.mean(dim=0, keepdim=True) + decoder.reference_mean.double().repeat_interleave(B)[None]).to(x.dtype)
+        out.append(p.reshape(n, 3, B).permute(2, 0, 1))
+    return torch.cat(out)
+
+
 def encode_per_vertex(reference, faces, deformed):
     """Baseline: the reference algorithm written as a loop over one-rings, as in the C++."""
     ref = acap.ACAPReference(reference, faces)
@@ -154,8 +185,14 @@ def main():
             x = torch.tensor(batch, dtype=dtype)
             with torch.no_grad():
                 t_torch, w_torch = timed(lambda: decoder(x))
-            print(f"  torch {str(dtype)[6:]:7s}        {t_torch / args.parts * 1e3:.3f} ms/part "
+                t_before, w_before = timed(lambda: decode_torch_before(decoder, x))
+                same = (decoder(x[:16]) - decode_torch_before(decoder, x[:16])).abs().max().item()
+            name = str(dtype)[6:]
+            print(f"  torch {name:7s}        {t_torch / args.parts * 1e3:.3f} ms/part "
                   f"({w_torch / args.parts * 1e3:.3f})   CPU, all {args.parts} in one call (chunks of {decoder.chunk})")
+            print(f"  torch {name:7s} before {t_before / args.parts * 1e3:.3f} ms/part "
+                  f"({w_before / args.parts * 1e3:.3f})   baseline: one broadcast product for T = R S; "
+                  f"same result to {same:.1e}; ratio {t_before / t_torch:.2f}")  # fmt: skip
     except ImportError:
         print("  torch  not installed")
 

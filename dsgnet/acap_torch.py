@@ -24,7 +24,9 @@ _STRETCH = [3, 4, 5, 4, 6, 7, 5, 7, 8]
 
 
 class _PinnedSolve(torch.autograd.Function):
-    """``x = A^-1 b`` for the pinned Laplacian ``A`` (symmetric): ``(n-1, c) -> (n-1, c)``."""
+    """``x = A^-1 b`` for the Laplacian ``A`` with vertex 0 pinned: ``(n, c) -> (n, c)``,
+    row 0 of ``b`` ignored and row 0 of ``x`` zero. ``A`` is symmetric, so the backward
+    pass is the same solve."""
 
     @staticmethod
     def forward(ctx, b, decoder):
@@ -137,28 +139,29 @@ class ACAPDecoder(torch.nn.Module):
             c = None if center is None else center.reshape(B, 3)
             parts = range(0, B, self.chunk)
             return torch.cat([self(features[i : i + self.chunk], None if c is None else c[i : i + self.chunk]) for i in parts])
-        # (x, part) rows by (y, vertex) columns: the layout of acapkit's batched decode
-        T = deformation_from_features(features.permute(2, 0, 1), channels_first=True)  # (3, 3, B, n)
-        T = T.permute(0, 2, 1, 3).reshape(3 * B, 3 * n)
-        b = self._rhs(T.T)  # (n, 3B), columns (x, part)
-        x = _PinnedSolve.apply(b[1:], self)
-        p = torch.cat([torch.zeros_like(b[:1]), x], dim=0)
+        # rows (part, x), columns (y, vertex): the layout of acapkit's batched decode
+        T = torch.stack(_gradient_entries(features.permute(2, 0, 1)), dim=1).reshape(3 * B, 3 * n)
+        b = self._rhs(T.T)  # (n, 3B), columns (part, x)
+        p = _PinnedSolve.apply(b, self)
         target = self.reference_mean.to(p).expand(B, 3) if center is None else center.reshape(B, 3)
-        p = p - p.mean(dim=0, keepdim=True) + target.T.reshape(1, 3 * B)
-        return p.reshape(n, 3, B).permute(2, 0, 1)
+        p = p + (target.reshape(1, 3 * B) - p.mean(dim=0, keepdim=True))  # one pass over p
+        return p.reshape(n, B, 3).permute(1, 0, 2)
 
     def _use_dense(self, device):
         return self.backend == "dense" or (self.backend == "auto" and device.type != "cpu")
 
     def _solve(self, b):
+        """``(n, c) -> (n, c)``: the pinned solve of rows 1..n-1, row 0 zero."""
         if self._use_dense(b.device):
             inv = self._dense_inverse
             if inv is None or inv.device != b.device or inv.dtype != b.dtype:
                 A = self.reference.laplacian[1:, 1:].toarray()
                 inv = torch.linalg.inv(torch.as_tensor(A, device=b.device, dtype=torch.float64))
                 self._dense_inverse = inv = inv.to(b.dtype)
-            return inv @ b
-        x = self.reference.solve_pinned(b.detach().cpu().numpy())
+            return torch.cat([torch.zeros_like(b[:1]), inv @ b[1:]])
+        x = np.empty(b.shape)
+        x[0] = 0.0
+        self.reference.solve_pinned(b[1:].detach().cpu().numpy(), out=x[1:])
         return torch.as_tensor(x, dtype=b.dtype, device=b.device)
 
 
@@ -171,19 +174,27 @@ def deformation_from_features(features, channels_first=False):
     """
     if not channels_first:
         return deformation_from_features(torch.movedim(features, -1, 0), True).movedim(0, -1).movedim(0, -1)
+    return torch.stack(_gradient_entries(features)).reshape((3, 3) + features.shape[1:])
+
+
+def _gradient_entries(features):
+    """The nine entries ``T[x, y]`` (row-major) of ``exp(K) S`` of channels-first features ``(9, ...)``."""
     f = features.contiguous()
     wx, wy, wz = -f[2], f[1], -f[0]
     # half-angle Rodrigues (as numpy's): no cancellation at small angles; the angle is
     # sqrt(t^2 + 1e-24), so its gradient is finite at zero (both coefficients multiply w)
     t = torch.sqrt(wx * wx + wy * wy + wz * wz + 1e-24)
-    s = torch.sin(0.5 * t)
-    a = 2.0 * s * torch.cos(0.5 * t) / t
-    b = 2.0 * (s / t) ** 2
+    h = 0.5 * t
+    s = torch.sin(h)
+    st = s / t
+    a = 2.0 * st * torch.cos(h)
+    b = 2.0 * st * st
     c = 1.0 - 2.0 * s * s
     bx, by, bz = b * wx, b * wy, b * wz
     bxy, bxz, byz = bx * wy, bx * wz, by * wz
     ax, ay, az = a * wx, a * wy, a * wz
-    R = torch.stack([c + bx * wx, bxy - az, bxz + ay, bxy + az, c + by * wy, byz - ax, bxz - ay, byz + ax, c + bz * wz])
-    S = f[_STRETCH]
-    R, S = R.reshape((3, 3) + f.shape[1:]), S.reshape((3, 3) + f.shape[1:])
-    return (R[:, :, None] * S[None]).sum(1)  # 2x faster than einsum's batched products here
+    R = ((c + bx * wx, bxy - az, bxz + ay), (bxy + az, c + by * wy, byz - ax), (bxz - ay, byz + ax, c + bz * wz))
+    S = [f[k] for k in _STRETCH]
+    # entry by entry on (parts, vertices) tensors: 20-30% faster than one broadcast
+    # (3, 3, 3, ...) product and its sum, the backward pass as fast
+    return [R[x][0] * S[y] + R[x][1] * S[3 + y] + R[x][2] * S[6 + y] for x in range(3) for y in range(3)]

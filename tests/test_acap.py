@@ -163,9 +163,9 @@ def test_batched_rhs_equals_the_per_edge_operator(rng):
     ref = T.acap
     feats = acap.IDENTITY_FEATURE + rng.normal(scale=0.3, size=(5, len(T.vertices), 9))
     blocks = acap.gradients_by_entry(np.ascontiguousarray(feats.transpose(2, 0, 1)))
-    b = ref.rhs_blocks @ blocks.reshape(15, -1).T  # columns (coordinate, part)
+    b = ref.rhs_blocks @ blocks.reshape(15, -1).T  # columns (part, coordinate)
     expected = ref.rhs(acap.deformation_from_features(feats))  # columns (part, coordinate)
-    assert np.abs(b.reshape(-1, 3, 5).transpose(0, 2, 1).reshape(-1, 15) - expected).max() < 1e-13
+    assert np.abs(b - expected).max() < 1e-13
     assert ref.rhs_blocks.nnz < ref.rhs_operator.nnz / 10
 
 
@@ -199,6 +199,10 @@ def test_bad_inputs_name_the_reason():
         acap.decode(np.zeros((5402, 8)))
     with pytest.raises(InputError, match="NaN"):
         acap.decode(np.full((5402, 9), np.nan))
+    batch = np.tile(acap.IDENTITY_FEATURE, (6, 5402, 1))
+    batch[5, 17, 8] = np.inf  # in the last chunk, in a channel the right-hand side may drop
+    with pytest.raises(InputError, match="NaN or infinite"):
+        acap.decode(batch, chunk=4)
     v, f = box_mesh(segments=1)
     two = (np.vstack([v, v + 3.0]), np.vstack([f, f + len(v)]))
     with pytest.raises(InputError, match="2 pieces"):
