@@ -15,6 +15,11 @@ Zollhofer et al.):
   narrow strips instead of buckling into pleats), or its rotation (ARAP);
 - one sparse linear solve per iteration (the three coordinates share the matrix).
 
+Where the result still folds, the fit is redone with steps that fold nothing new: the
+last level from its start, then, if needed, the template straight from the start
+placement (a flat sheet with a star-shaped outline starts from the box mapped radially
+onto it, and takes that fit alone).
+
 The target is sampled (area-weighted), so the cost does not grow with its triangle
 count beyond the sampling itself; coordinates are normalised by the part's bounding-box
 diagonal, so every weight is scale-free. The result keeps the template's vertex order
@@ -62,6 +67,12 @@ class Options:
     fold_free_refit : bool     where the result still folds after the untangle, fit the last
                                level again from its start with steps that fold nothing new
                                (:func:`_fold_free_step`) and keep whichever folds less
+    fold_free_restart : tuple  (iterations, rigidity_start, rigidity_end): where the result
+                               still folds after the refit, fit the template once more
+                               straight from the start placement (for a flat part with a
+                               star-shaped outline, the box mapped radially onto it) with
+                               fold-free steps, and keep that if it folds less and lies no
+                               farther than twice from the part; () turns it off
     min_thickness : float      the registration box's smallest edge, as a fraction of its
                                largest: the template squashed thinner than about 3e-3 has
                                reflected ACAP features at its corners (det <= 0) before any
@@ -79,6 +90,7 @@ class Options:
     local_model: str = "affine"
     bent_start: float = 0.9
     fold_free_refit: bool = True
+    fold_free_restart: tuple = (30, 2.0, 0.05)
     min_thickness: float = 4e-3
     seed: int = 0
     report_samples: int = 10000
@@ -261,9 +273,65 @@ def register(vertices, faces, options=Options(), source="part"):
     spacing = np.sqrt(topology.face_areas(target_v, f).sum() / len(samples))  # between samples
     target = _Target(samples, normals, spacing)
     # a sheet has no centre curve to bend along: flat parts start from the box
-    place, start_name = _start(samples, box.rotation, box.size / scale, B, 0.0 if flat else options.bent_start)
+    distance = _SampleDistance(samples)
+    ratio = 0.0 if flat else options.bent_start
+    place, start_name = _start(samples, box.rotation, box.size / scale, B, distance, ratio)
     if start_name == "bent":
         options = replace(options, reverse_weight=0.0)
+    radial = _radial_placement(target_v, f, box.rotation, box.size / scale, B) if flat else None
+    fine = _level(30)
+
+    def fold_free_fit(first):
+        iterations, rigid0, rigid1 = options.fold_free_restart
+        rigidity = (rigid0, rigid1)
+        y = _fit_level(fine, first(fine.vertices), B, target, reverse, iterations, rigidity, options, fold_free=True)
+        return _untangle(y, fine, target.project)
+
+    refit = restart = None
+    t = fine.vertices
+    radial_first = radial is not None and distance(radial(t)) < options.bent_start * distance(place(t))
+    if options.fold_free_restart and radial_first:
+        # a sheet whose outline is not its box (a disc): the fit from the box folds where
+        # the box's corners must retract onto the outline (115 faces); from the radial start
+        # with fold-free steps it does not, and the coarse levels would only cost time
+        x, untangle_steps = fold_free_fit(radial)
+        start_name = "radial"
+    else:
+        x, level_start = _fit_levels(place, B, target, reverse, options)
+        x, untangle_steps = _untangle(x, fine, target.project)
+        if options.fold_free_refit and _folded_faces(fine, x).any():
+            _, iterations, rigid0, rigid1 = options.levels[-1]
+            y = _fit_level(fine, level_start, B, target, reverse, iterations, (rigid0, rigid1), options, fold_free=True)
+            y, steps = _untangle(y, fine, target.project)
+            refit = bool(_folded_faces(fine, y).sum() < _folded_faces(fine, x).sum())
+            if refit:
+                x, untangle_steps = y, steps
+        if options.fold_free_restart and _folded_faces(fine, x).any():
+            first, first_name = (radial, "radial") if radial is not None else (place, start_name)
+            y, steps = fold_free_fit(first)
+            fewer = _folded_faces(fine, y).sum() < _folded_faces(fine, x).sum()
+            restart = bool(fewer and distance(y) <= 2.0 * distance(x))
+            if restart:
+                x, untangle_steps, start_name = y, steps, first_name
+    registered = x * scale + centre
+    seconds = time.perf_counter() - start
+    report = quality_report(registered, v, f, options.report_samples, options.seed, box=box)
+    report.update(
+        cleaning=notes,
+        start=start_name,
+        flat=flat,
+        untangle_steps=untangle_steps,
+        fold_free_refit=refit,
+        fold_free_restart=restart,
+        seconds=round(seconds, 4),
+        report_seconds=round(time.perf_counter() - start - seconds, 4),
+    )
+    return Registration(registered, box, report)
+
+
+def _fit_levels(place, B, target, reverse, options):
+    """The coarse-to-fine fit from a placement: the template's vertices and the last
+    level's start (the interpolated, untangled coarser fit)."""
     x, previous = None, None
     for segments, iterations, rigid0, rigid1 in options.levels:
         level = _level(segments)
@@ -274,27 +342,7 @@ def register(vertices, faces, options=Options(), source="part"):
         level_start = x
         x = _fit_level(level, x, B, target, reverse, iterations, (rigid0, rigid1), options)
         previous = segments
-    x, untangle_steps = _untangle(x, level, target.project)
-    refit = None
-    if options.fold_free_refit and _folded_faces(level, x).any():
-        y = _fit_level(level, level_start, B, target, reverse, iterations, (rigid0, rigid1), options, fold_free=True)
-        y, steps = _untangle(y, level, target.project)
-        refit = bool(_folded_faces(level, y).sum() < _folded_faces(level, x).sum())
-        if refit:
-            x, untangle_steps = y, steps
-    registered = x * scale + centre
-    seconds = time.perf_counter() - start
-    report = quality_report(registered, v, f, options.report_samples, options.seed, box=box)
-    report.update(
-        cleaning=notes,
-        start=start_name,
-        flat=flat,
-        untangle_steps=untangle_steps,
-        fold_free_refit=refit,
-        seconds=round(seconds, 4),
-        report_seconds=round(time.perf_counter() - start - seconds, 4),
-    )
-    return Registration(registered, box, report)
+    return x, level_start
 
 
 def _two_sided_if_flat(samples, normals, target_v, target_f, box, scale, rim_samples=2000, seed=0):
@@ -333,9 +381,10 @@ def _two_sided_if_flat(samples, normals, target_v, target_f, box, scale, rim_sam
     return out, facing, True
 
 
-def _outline_samples(vertices, faces, axis, count, seed):
-    """Points ``(c, 3)`` on the outline of a flat mesh seen along ``axis`` (edges whose
-    faces all lie on one side of them), by length, and their outward in-plane normals."""
+def _outline_edges(vertices, faces, axis):
+    """The outline of a flat mesh seen along ``axis``: edges whose faces all lie on one
+    side of them, once each, as end points ``a, b`` ``(e, 3)`` and ``side`` ``(e,)``, the
+    sign of ``((b - a) x (faces' side)) . axis``."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     opposite = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]])
     key = np.sort(e, axis=1)  # sides relative to each edge's one direction
@@ -349,16 +398,103 @@ def _outline_samples(vertices, faces, axis, count, seed):
     np.maximum.at(hi, group, side)
     outline = np.flatnonzero(lo[group] == hi[group])
     outline = outline[np.unique(group[outline], return_index=True)[1]]  # one half-edge per edge
-    if len(outline) == 0 or count <= 0:
+    return a[outline], b[outline], side[outline]
+
+
+def _outline_samples(vertices, faces, axis, count, seed):
+    """Points ``(c, 3)`` on the outline of a flat mesh seen along ``axis``
+    (:func:`_outline_edges`), by length, and their outward in-plane normals."""
+    a, b, s = _outline_edges(vertices, faces, axis)
+    if len(a) == 0 or count <= 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
-    a, b, s = a[outline], b[outline], side[outline]
     length = np.linalg.norm(b - a, axis=1)
     rng = np.random.default_rng(seed)
-    pick = rng.choice(len(outline), size=count, p=length / length.sum())
+    pick = rng.choice(len(a), size=count, p=length / length.sum())
     t = rng.uniform(0.0, 1.0, count)[:, None]
     out = np.cross(b - a, axis) * s[:, None]  # in the plane, away from the faces
     out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
     return a[pick] + t * (b[pick] - a[pick]), out[pick]
+
+
+def _radial_placement(vertices, faces, rotation, size, B):
+    """The box mapped radially onto a flat part's outline, as a placement function, or
+    None where the outline is not star-shaped from the part's area centroid.
+
+    In the plane, every placed template vertex moves along its ray from the centroid by
+    the ratio of the outline's distance to the box rectangle's along that ray; across
+    the plane it stays. A positive factor per direction, continuous where the outline
+    is star-shaped (every ray meets it once): no face turns over, and the box's sides
+    land on the outline (a disc: the square's corners on the circle), where the fit
+    from the box must retract them itself.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float   the part, in the box-centred normalised frame
+    faces : (m, 3) int
+    rotation, size : the box's axes (columns) and edge lengths in that frame
+    B : (3, 3) float          the template-to-box placement
+    """
+    k = int(np.argmin(size))
+    plane = [i for i in range(3) if i != k]
+    a, b, _ = _outline_edges(vertices, faces, rotation[:, k])
+    if len(a) < 3:
+        return None
+    a, b = (a @ rotation)[:, plane], (b @ rotation)[:, plane]
+    tri = (vertices @ rotation)[:, plane][faces]
+    u, w = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    area = 0.5 * np.abs(u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0])
+    centre = (tri.mean(axis=1) * area[:, None]).sum(axis=0) / area.sum()
+    half = 0.5 * size[plane]
+
+    def rays(p):
+        """In-plane offsets from the centre and, per ray, whether it meets the outline
+        once, and its scale factor."""
+        q = (p @ B.T @ rotation)[:, plane] - centre
+        r = np.linalg.norm(q, axis=1)
+        d = q / np.maximum(r, 1e-300)[:, None]
+        t_outline, t_far = _ray_hits_2d(centre, d, a, b)
+        inside = r > 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            once = np.isfinite(t_outline) & (t_far - t_outline <= 1e-9 * t_outline)
+            exits = [np.where(d[:, i] > 0, half[i] - centre[i], -half[i] - centre[i]) / d[:, i] for i in range(2)]
+            t_box = np.min(np.where(np.abs(d) > 0, np.stack(exits, axis=1), np.inf), axis=1)
+            factor = np.where(inside, t_outline / t_box, 1.0)
+        return q, inside, once, factor
+
+    _, inside, once, _ = rays(get_template().vertices)
+    if not once[inside].all():
+        return None
+
+    def place(p):
+        q, _, _, factor = rays(p)
+        x = p @ B.T @ rotation
+        x[:, plane] = centre + q * factor[:, None]
+        return x @ rotation.T
+
+    return place
+
+
+def _ray_hits_2d(origin, directions, a, b, chunk=2048):
+    """Where the rays ``origin + t d`` (``d`` unit ``(k, 2)``, ``t > 0``) cross the
+    segments ``a -> b`` ``(m, 2)``, ends included.
+
+    Returns
+    -------
+    near, far : (k,) float   the nearest and farthest crossing (inf, -inf: none); equal
+                             where a ray crosses once (at a shared end: twice, at one t)
+    """
+    e, w = b - a, a - origin
+    near, far = np.full(len(directions), np.inf), np.full(len(directions), -np.inf)
+    for lo in range(0, len(directions), chunk):
+        d = directions[lo : lo + chunk, None, :]
+        den = d[..., 0] * e[:, 1] - d[..., 1] * e[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / den
+            s = (w[:, 0] * d[..., 1] - w[:, 1] * d[..., 0]) / den
+        hit = (t > 0) & (s >= -1e-12) & (s <= 1.0 + 1e-12)
+        near[lo : lo + chunk] = np.where(hit, t, np.inf).min(axis=1)
+        far[lo : lo + chunk] = np.where(hit, t, -np.inf).max(axis=1)
+    return near, far
 
 
 class _Target:
@@ -711,12 +847,25 @@ def _face_normals(vertices, faces):
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
-def _start(samples, rotation, size, B, ratio, probes=3000):
+class _SampleDistance:
+    """Symmetric mean nearest-neighbour distance between placed vertices and up to
+    ``probes`` of the target samples (vertices to samples and back): how well a
+    placement covers the part, cheaply."""
+
+    def __init__(self, samples, probes=3000):
+        self.probe = samples[:: max(1, len(samples) // probes)]
+        self.tree = cKDTree(self.probe)
+
+    def __call__(self, x):
+        return 0.5 * (self.tree.query(x)[0].mean() + cKDTree(x).query(self.probe)[0].mean())
+
+
+def _start(samples, rotation, size, B, distance, ratio):
     """The first level's placement: the template in the box, or bent along the part.
 
-    The bent placement (:func:`_bent_placement`) is taken when its symmetric mean
-    distance to the part (template vertices to samples and back, nearest neighbours) is
-    below ``ratio`` times the straight box's, so straight parts keep the box start.
+    The bent placement (:func:`_bent_placement`) is taken when its ``distance`` to the
+    part (a :class:`_SampleDistance`) is below ``ratio`` times the straight box's, so
+    straight parts keep the box start.
 
     Returns
     -------
@@ -732,13 +881,7 @@ def _start(samples, rotation, size, B, ratio, probes=3000):
     bent = _bent_placement(samples, rotation, size)
     if bent is None:
         return placed, "box"
-    probe = samples[:: max(1, len(samples) // probes)]
-    tree = cKDTree(probe)
     t = get_template().vertices
-
-    def distance(x):
-        return 0.5 * (tree.query(x)[0].mean() + cKDTree(x).query(probe)[0].mean())
-
     if distance(bent(t)) < ratio * distance(placed(t)):
         return bent, "bent"
     return placed, "box"

@@ -185,7 +185,7 @@ def main():
             x = torch.tensor(batch, dtype=dtype)
             with torch.no_grad():
                 t_torch, w_torch = timed(lambda: decoder(x))
-                t_before, w_before = timed(lambda: decode_torch_before(decoder, x))
+                t_before, w_before = timed(lambda x=x: decode_torch_before(decoder, x))
                 same = (decoder(x[:16]) - decode_torch_before(decoder, x[:16])).abs().max().item()
             name = str(dtype)[6:]
             print(f"  torch {name:7s}        {t_torch / args.parts * 1e3:.3f} ms/part "

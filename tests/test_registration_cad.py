@@ -23,10 +23,13 @@ def test_cad_parts_register_without_folds_and_round_trip(name):
     assert r["acap_roundtrip_mean"] < 5e-4 and r["acap_roundtrip_max"] < 5e-3
 
 
-@pytest.mark.xfail(strict=True, reason="the sharp L-corner (20 faces) still folds: docs/registration.md")
 def test_sharp_l_corner_registers_without_folds():
     v, f = procedural.cad_l_corner()
-    assert registration.register(v, f, FAST).report["inverted_triangles"] == 0
+    r = registration.register(v, f, FAST).report
+    assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and not r["folded"], r
+    # through the fold-free restart from the bent start (the coarse-to-fine fit folds here)
+    assert r["start"] == "bent" and r["fold_free_restart"] is True
+    assert r["chamfer_mean"] < 1e-3 and r["hausdorff"] < 5e-2
 
 
 def test_cad_builders_make_closed_low_poly_meshes():
@@ -67,19 +70,39 @@ def test_flat_square_box_is_the_minimum_rectangle_at_any_orientation(rng):
         assert np.isclose(abs(box.rotation[:, np.argmin(box.size)] @ R[:, 2]), 1.0)
 
 
-@pytest.mark.parametrize("shape", ["squashed template", "rectangle"])
-def test_flat_parts_register_onto_their_box_without_folds(shape):
+@pytest.mark.parametrize("shape, start", [("squashed template", "box"), ("rectangle", "box"), ("disc", "radial")])
+def test_flat_parts_register_onto_their_box_without_folds(shape, start):
     if shape == "rectangle":
         v, f = np.array([[0, 0, 0], [0.5, 0, 0], [0.5, 0.3, 0], [0, 0.3, 0.0]]), np.array([[0, 1, 2], [0, 2, 3]])
+    elif shape == "disc":  # the square box's corners must retract onto the circle (115 folds from the box)
+        a = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+        v = np.vstack([[0.0, 0.0, 0.0], np.column_stack([0.2 * np.cos(a), 0.2 * np.sin(a), np.zeros(64)])])
+        f = np.array([[0, i + 1, (i + 1) % 64 + 1] for i in range(64)])
     else:
         v, f = T.vertices * [1.0, 1.0, 0.0], T.faces
     result = registration.register(v, f, FAST)
     r = result.report
-    assert r["flat"] and r["start"] == "box"
+    assert r["flat"] and r["start"] == start
     assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and r["acap_roundtrip_max"] < 5e-3
     # the template lies on both sides of the sheet, half the registration box's thickness away
     half = 0.5 * result.box.size.min() / r["diagonal"]
     assert abs(r["chamfer_mean"] - half) < 0.2 * half and r["hausdorff"] < 2 * half
+
+
+def test_radial_placement_needs_a_star_shaped_outline():
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]]) - 0.5
+    B = np.diag([2.0, 2.0, 0.008])
+    size = np.array([1.0, 1.0, 4e-3])
+    place = registration._radial_placement(square, np.array([[0, 1, 2], [0, 2, 3]]), np.eye(3), size, B)
+    assert np.abs(place(T.vertices) - T.vertices @ B.T).max() < 1e-12  # a part that is its box: the box
+    ring = []  # an annulus: rays from its centroid cross the outline twice
+    a = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
+    circle = np.column_stack([np.cos(a), np.sin(a), 0 * a])
+    v = np.vstack([circle, 0.5 * circle]) * 0.5
+    for i in range(16):
+        j = (i + 1) % 16
+        ring += [[i, j, 16 + j], [i, 16 + j, 16 + i]]
+    assert registration._radial_placement(v, np.array(ring), np.eye(3), size, B) is None
 
 
 def test_round_trip_is_exact_for_a_similarity_and_large_for_a_fold():
@@ -93,7 +116,13 @@ def test_round_trip_is_exact_for_a_similarity_and_large_for_a_fold():
 
 
 def test_cli_register_warns_about_a_fold_and_reports_the_round_trip(tmp_path):
-    v, f = procedural.cad_l_corner()
+    import trimesh
+
+    # a T of two overlapping bars (a soup that crosses itself): it still folds
+    bar, stem = trimesh.creation.box([0.3, 0.04, 0.05]), trimesh.creation.box([0.04, 0.25, 0.05])
+    stem.apply_translation([0.0, -0.145, 0.0])
+    t = trimesh.util.concatenate([bar, stem])
+    v, f = np.asarray(t.vertices), np.asarray(t.faces)
     part, out, report = tmp_path / "l.obj", tmp_path / "reg.obj", tmp_path / "r.json"
     meshio.save_obj(part, v, f)
     result = CliRunner().invoke(main, ["register", str(part), "-o", str(out), "--report", str(report)])
