@@ -17,8 +17,8 @@ Zollhofer et al.):
 
 Where the result still folds, the fit is redone with steps that fold nothing new: the
 last level from its start, then, if needed, the template straight from the start
-placement (a flat sheet with a star-shaped outline starts from the box mapped radially
-onto it, and takes that fit alone).
+placement. A flat sheet whose outline is star-shaped and not its box takes that fit
+alone, from the box mapped onto the outline (:func:`_radial_placement`).
 
 The target is sampled (area-weighted), so the cost does not grow with its triangle
 count beyond the sampling itself; coordinates are normalised by the part's bounding-box
@@ -69,10 +69,11 @@ class Options:
                                (:func:`_fold_free_step`) and keep whichever folds less
     fold_free_restart : tuple  (iterations, rigidity_start, rigidity_end): where the result
                                still folds after the refit, fit the template once more
-                               straight from the start placement (for a flat part with a
-                               star-shaped outline, the box mapped radially onto it) with
-                               fold-free steps, and keep that if it folds less and lies no
-                               farther than twice from the part; () turns it off
+                               straight from the start placement with fold-free steps, and
+                               keep that if it folds less and lies no farther than twice
+                               from the part; the same fit from the box mapped onto the
+                               outline is all a flat part gets where its outline is
+                               star-shaped and not its box; () turns both off
     min_thickness : float      the registration box's smallest edge, as a fraction of its
                                largest: the template squashed thinner than about 3e-3 has
                                reflected ACAP features at its corners (det <= 0) before any
@@ -285,7 +286,10 @@ def register(vertices, faces, options=Options(), source="part"):
         iterations, rigid0, rigid1 = options.fold_free_restart
         rigidity = (rigid0, rigid1)
         y = _fit_level(fine, first(fine.vertices), B, target, reverse, iterations, rigidity, options, fold_free=True)
-        return _untangle(y, fine, target.project)
+        z, steps = _untangle(y, fine, target.project)
+        if _folded_faces(fine, z).sum() > _folded_faces(fine, y).sum():
+            return y, 0  # the untangle made it worse (it can: 2 folded faces became 807 on a disc)
+        return z, steps
 
     refit = restart = None
     t = fine.vertices
@@ -307,12 +311,11 @@ def register(vertices, faces, options=Options(), source="part"):
             if refit:
                 x, untangle_steps = y, steps
         if options.fold_free_restart and _folded_faces(fine, x).any():
-            first, first_name = (radial, "radial") if radial is not None else (place, start_name)
-            y, steps = fold_free_fit(first)
+            y, steps = fold_free_fit(place)
             fewer = _folded_faces(fine, y).sum() < _folded_faces(fine, x).sum()
             restart = bool(fewer and distance(y) <= 2.0 * distance(x))
             if restart:
-                x, untangle_steps, start_name = y, steps, first_name
+                x, untangle_steps = y, steps
     registered = x * scale + centre
     seconds = time.perf_counter() - start
     report = quality_report(registered, v, f, options.report_samples, options.seed, box=box)
@@ -416,16 +419,19 @@ def _outline_samples(vertices, faces, axis, count, seed):
     return a[pick] + t * (b[pick] - a[pick]), out[pick]
 
 
-def _radial_placement(vertices, faces, rotation, size, B):
-    """The box mapped radially onto a flat part's outline, as a placement function, or
-    None where the outline is not star-shaped from the part's area centroid.
+def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005):
+    """The box mapped onto a flat part's outline, as a placement function, or None where
+    the outline is not star-shaped from the box's centre.
 
-    In the plane, every placed template vertex moves along its ray from the centroid by
-    the ratio of the outline's distance to the box rectangle's along that ray; across
-    the plane it stays. A positive factor per direction, continuous where the outline
-    is star-shaped (every ray meets it once): no face turns over, and the box's sides
-    land on the outline (a disc: the square's corners on the circle), where the fit
-    from the box must retract them itself.
+    In the plane, the box's rectangle is mapped onto the ellipse inscribed in it by the
+    square-to-disc "elliptical grid" map ``(u sqrt(1 - v^2 / 2), v sqrt(1 - u^2 / 2))``
+    (smooth inside: a plain radial map has a kink along the box's diagonals, where it
+    folded 9-12 faces of the thin template), then along the rays from the box's centre
+    onto the outline; across the plane nothing moves. Where the outline is star-shaped
+    (every ray meets it once) the scale per ray is positive and continuous, no face
+    turns over, and the box's sides land on the outline. The four corner columns go
+    ``corner_push`` beyond it: a corner triangle of a cap has its three vertices on the
+    rim, and on one straight edge of the outline it would have no area.
 
     Parameters
     ----------
@@ -440,35 +446,31 @@ def _radial_placement(vertices, faces, rotation, size, B):
     if len(a) < 3:
         return None
     a, b = (a @ rotation)[:, plane], (b @ rotation)[:, plane]
-    tri = (vertices @ rotation)[:, plane][faces]
-    u, w = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    area = 0.5 * np.abs(u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0])
-    centre = (tri.mean(axis=1) * area[:, None]).sum(axis=0) / area.sum()
     half = 0.5 * size[plane]
+    origin = np.zeros(2)
 
-    def rays(p):
-        """In-plane offsets from the centre and, per ray, whether it meets the outline
-        once, and its scale factor."""
-        q = (p @ B.T @ rotation)[:, plane] - centre
-        r = np.linalg.norm(q, axis=1)
-        d = q / np.maximum(r, 1e-300)[:, None]
-        t_outline, t_far = _ray_hits_2d(centre, d, a, b)
+    def onto_outline(p):
+        """In-plane positions on the inscribed ellipse, whether each one's ray meets the
+        outline once, and the scale factor onto it."""
+        u = np.clip(p[:, plane] / 0.25, -1.0, 1.0)
+        e = u * np.sqrt(1.0 - 0.5 * u[:, ::-1] ** 2) * half
+        r = np.linalg.norm(e, axis=1)
+        d = e / np.maximum(r, 1e-300)[:, None]
+        t_outline, t_far = _ray_hits_2d(origin, d, a, b)
         inside = r > 1e-12
         with np.errstate(divide="ignore", invalid="ignore"):
             once = np.isfinite(t_outline) & (t_far - t_outline <= 1e-9 * t_outline)
-            exits = [np.where(d[:, i] > 0, half[i] - centre[i], -half[i] - centre[i]) / d[:, i] for i in range(2)]
-            t_box = np.min(np.where(np.abs(d) > 0, np.stack(exits, axis=1), np.inf), axis=1)
-            factor = np.where(inside, t_outline / t_box, 1.0)
-        return q, inside, once, factor
+            factor = np.where(inside, t_outline * np.sqrt(((d / half) ** 2).sum(axis=1)), 1.0)
+        corner = (np.abs(u) >= 1.0 - 1e-9).all(axis=1)
+        return e, inside & ~once, np.where(corner, 1.0 + corner_push, 1.0) * factor
 
-    _, inside, once, _ = rays(get_template().vertices)
-    if not once[inside].all():
+    if onto_outline(get_template().vertices)[1].any():
         return None
 
     def place(p):
-        q, _, _, factor = rays(p)
+        e, _, factor = onto_outline(p)
         x = p @ B.T @ rotation
-        x[:, plane] = centre + q * factor[:, None]
+        x[:, plane] = e * factor[:, None]
         return x @ rotation.T
 
     return place

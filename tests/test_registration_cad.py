@@ -75,9 +75,7 @@ def test_flat_parts_register_onto_their_box_without_folds(shape, start):
     if shape == "rectangle":
         v, f = np.array([[0, 0, 0], [0.5, 0, 0], [0.5, 0.3, 0], [0, 0.3, 0.0]]), np.array([[0, 1, 2], [0, 2, 3]])
     elif shape == "disc":  # the square box's corners must retract onto the circle (115 folds from the box)
-        a = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
-        v = np.vstack([[0.0, 0.0, 0.0], np.column_stack([0.2 * np.cos(a), 0.2 * np.sin(a), np.zeros(64)])])
-        f = np.array([[0, i + 1, (i + 1) % 64 + 1] for i in range(64)])
+        v, f = _disc()
     else:
         v, f = T.vertices * [1.0, 1.0, 0.0], T.faces
     result = registration.register(v, f, FAST)
@@ -89,16 +87,26 @@ def test_flat_parts_register_onto_their_box_without_folds(shape, start):
     assert abs(r["chamfer_mean"] - half) < 0.2 * half and r["hausdorff"] < 2 * half
 
 
-def test_radial_placement_needs_a_star_shaped_outline():
-    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]]) - 0.5
-    B = np.diag([2.0, 2.0, 0.008])
-    size = np.array([1.0, 1.0, 4e-3])
-    place = registration._radial_placement(square, np.array([[0, 1, 2], [0, 2, 3]]), np.eye(3), size, B)
-    assert np.abs(place(T.vertices) - T.vertices @ B.T).max() < 1e-12  # a part that is its box: the box
-    ring = []  # an annulus: rays from its centroid cross the outline twice
-    a = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
-    circle = np.column_stack([np.cos(a), np.sin(a), 0 * a])
-    v = np.vstack([circle, 0.5 * circle]) * 0.5
+def _disc(sections=64, radius=0.2):
+    a = np.linspace(0.0, 2.0 * np.pi, sections, endpoint=False)
+    v = np.vstack([[0.0, 0.0, 0.0], np.column_stack([radius * np.cos(a), radius * np.sin(a), np.zeros(sections)])])
+    return v, np.array([[0, i + 1, (i + 1) % sections + 1] for i in range(sections)])
+
+
+def test_radial_placement_is_fold_free_on_a_disc_and_needs_a_star_shaped_outline():
+    v, f = _disc()
+    size, B = np.array([0.4, 0.4, 1.6e-3]), np.diag([0.8, 0.8, 3.2e-3])  # the disc's box, and the template in it
+    place = registration._radial_placement(v, f, np.eye(3), size, B)
+    level = registration._level(30)
+    x = place(level.vertices)
+    assert not registration._folded_faces(level, x).any()
+    rim = (np.abs(level.vertices[:, :2]) >= 0.25 - 1e-9).any(axis=1)  # the box's sides
+    r = np.linalg.norm(x[:, :2], axis=1)
+    assert np.all(r[rim] > 0.2 * np.cos(np.pi / 64) - 1e-12) and np.all(r[rim] < 0.2 * 1.006)  # on the 64-gon
+    assert np.abs(x[:, 2] - level.vertices[:, 2] * 3.2e-3).max() < 1e-15  # nothing moves across the plane
+    ring = []  # an annulus: rays from its centre cross the outline twice
+    circle = _disc(16, 0.25)[0][1:]
+    v = np.vstack([circle, 0.5 * circle])
     for i in range(16):
         j = (i + 1) % 16
         ring += [[i, j, 16 + j], [i, 16 + j, 16 + i]]
