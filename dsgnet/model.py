@@ -91,6 +91,9 @@ class Config:
     # paper, section 3.3). Off: measured, it mixed better without the cycle and made the
     # trees less stable (docs/dsgnet.md, "The cycle's reconstructions")
     slot_labels: bool = False
+    # Weight of the slots' existence and label scores in the Hungarian matching (0: boxes
+    # only, StructureNet's); see matching_cost
+    match_scores: float = 1.0
     weights: dict = field(default_factory=lambda: dict(LOSS_WEIGHTS))
 
     def to_json(self):
@@ -258,7 +261,7 @@ class DSGNet(nn.Module):
             sd = self.struct_decoder(fs[inner], use_edges=self.config.edges)
             gd = self.decode_geometry_slots(fg[inner], sd, batch.label[lo + inner])
             pts = box_points(self.box_head(gd["children"], sd["children"]))  # (n, K, 26, 3)
-            cost = point_chamfer(pts[cpos].detach(), gt_points[child][:, None])  # (nc, K)
+            cost = matching_cost(self, sd, pts, gt_points[child], batch.label[child], batch.label[parent_rows], cpos)
             slot = match_children(cost, cpos)
             level = _level_losses(self, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi)
             leaf_inputs.append(level.pop("leaf_inputs"))
@@ -527,6 +530,28 @@ def _sibling_pairs(cpos, crank):
     same = (cpos[:, None] == cpos[None, :]) & (crank[:, None] < crank[None, :])
     ii, jj = torch.nonzero(same, as_tuple=True)
     return ii, jj
+
+
+def matching_cost(model, sd, pts, gt_points, labels, parent_labels, cpos):
+    """What assigning each ground-truth child to each slot of its parent costs: ``(nc, K)``.
+
+    The box Chamfer (``pts`` ``(n, K, 26, 3)`` decoded, ``gt_points`` ``(nc, 26, 3)``
+    true), plus ``config.match_scores`` times the slot's own verdict on being that child:
+    ``-log sigmoid(exists)`` and the cross-entropy of the child's label (``labels``
+    ``(nc,)``, among those allowed under ``parent_labels`` ``(n,)``), as DETR matches.
+    On boxes alone the slot a child got changed from shape to shape (the seat, in every
+    chair, went to one of 4 slots), so the code had to say which slot each shape uses;
+    with the scores a slot that already claims the child keeps it (docs/dsgnet.md,
+    "Slot matching").
+    """
+    cost = point_chamfer(pts[cpos].detach(), gt_points[:, None])
+    w = model.config.match_scores
+    if w:
+        exists = sd["exists"].detach()[cpos]  # (nc, K)
+        logits = _masked_labels(sd["labels"].detach()[cpos], model.allowed[parent_labels][cpos][:, None])
+        label_nll = F.cross_entropy(logits.transpose(1, 2), labels[:, None].expand_as(exists), reduction="none")
+        cost = cost + w * (F.softplus(-exists) + label_nll)
+    return cost
 
 
 def match_children(cost, cpos):

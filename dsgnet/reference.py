@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from dsgnet.model import RECON_TERMS, _masked_labels, match_children, scale_grad
+from dsgnet.model import RECON_TERMS, _masked_labels, match_children, matching_cost, scale_grad
 from dsgnet.modules import act, box_points, kl_divergence, point_chamfer
 
 
@@ -82,8 +82,9 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
         sd = model.struct_decoder(fs, use_edges=model.config.edges)
         gd = model.decode_geometry_slots(fg, sd, shape.label[i : i + 1])
         pts = box_points(model.box_head(gd["children"], sd["children"]))[0]  # (K, 26, 3)
-        cost = point_chamfer(pts[None].detach(), gt_points[kids][:, None])  # (n, K)
-        slot = match_children(cost, torch.zeros(len(kids), dtype=torch.long))
+        zero = torch.zeros(len(kids), dtype=torch.long, device=fs.device)
+        cost = matching_cost(model, sd, pts[None], gt_points[kids], shape.label[kids], shape.label[i : i + 1], zero)
+        slot = match_children(cost, zero)
         target = torch.zeros_like(sd["exists"][0])
         target[slot] = 1.0
         terms["exists"] = terms["exists"] + F.binary_cross_entropy_with_logits(sd["exists"][0], target, reduction="sum")

@@ -10,7 +10,7 @@ from acapkit.errors import InputError
 from acapkit.shards import open_shards
 from dsgnet import reference
 from dsgnet.data import TreeDataset, collate, shape_item
-from dsgnet.model import PART_TERMS, Config, DSGNet
+from dsgnet.model import PART_TERMS, Config, DSGNet, match_children, matching_cost
 from dsgnet.modules import (
     LatentNorm,
     MeshConv,
@@ -331,3 +331,24 @@ def test_geometry_slots_know_what_the_structure_decoder_made_of_them(data, slot_
     a = model.decode_geometry_slots(fg, same, root)["children"]
     b = model.decode_geometry_slots(fg, swapped, root)["children"]
     assert torch.equal(a, b) != slot_labels
+
+
+@pytest.mark.parametrize("match_scores", [1.0, 0.0])
+def test_a_slot_that_claims_a_child_keeps_it_when_boxes_tie(data, match_scores):
+    """Two slots with the same box: the one whose existence and label say "this child" is
+    matched (config.match_scores); on boxes alone the tie goes to the lower slot."""
+    model = make_model(data, feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(4, 2),
+                       match_scores=match_scores)  # fmt: skip
+    K, n_labels = model.config.max_children, model.n_labels
+    parent = int(data[0].label[0])
+    child = int(torch.nonzero(model.allowed[parent])[0, 0])
+    pts = torch.zeros(1, K, 26, 3)
+    pts[0, 2:] = 5.0  # slots 0 and 1 are the near ones, and equal
+    exists, labels = torch.full((1, K), -3.0), torch.zeros(1, K, n_labels)
+    exists[0, 1], labels[0, 1, child] = 4.0, 6.0
+    sd = {"exists": exists, "labels": labels}
+    cost = matching_cost(model, sd, pts, torch.zeros(1, 26, 3), torch.tensor([child]), torch.tensor([parent]),
+                         torch.zeros(1, dtype=torch.long))  # fmt: skip
+    slot = match_children(cost, torch.zeros(1, dtype=torch.long))
+    assert int(slot[0]) == (1 if match_scores else 0)
+    assert cost[0, 1] < cost[0, 2]  # the box still counts: far slots lose whatever they claim

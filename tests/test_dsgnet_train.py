@@ -93,13 +93,20 @@ def _free_port():
         return s.getsockname()[1]
 
 
+def _ddp_config():
+    # boxes alone in the matching: an untrained network's existence and label scores are
+    # near ties, which rounding (one process or two) breaks either way; this test is about
+    # the averaged gradients, not the matching
+    return small(cycle=False, match_scores=0.0)
+
+
 def _worker(rank, world, port, shards, out, result):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
     torch.set_num_threads(1)
     try:
         run = Run(shards, out, Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000),
-                  small(cycle=False), log=lambda *_: None)  # fmt: skip
+                  _ddp_config(), log=lambda *_: None)  # fmt: skip
         run.train()
         if rank == 0:
             result.put([p.detach().numpy() for p in run.model.parameters()])
@@ -123,7 +130,7 @@ def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
         assert p.exitcode == 0
     torch.set_num_threads(1)
     options = Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000)
-    single = Run(synchair_shards, tmp_path / "one", options, small(cycle=False), log=lambda *_: None)
+    single = Run(synchair_shards, tmp_path / "one", options, _ddp_config(), log=lambda *_: None)
     single.train()
     np.testing.assert_allclose(losses(tmp_path / "ddp"), losses(tmp_path / "one"), rtol=1e-5)
     compared, off = 0, 0
