@@ -273,7 +273,8 @@ def register(vertices, faces, options=Options(), source="part"):
     B = box.rotation * (box.size * 2.0) / scale
     spacing = np.sqrt(topology.face_areas(target_v, f).sum() / len(samples))  # between samples
     target = _Target(samples, normals, spacing)
-    # a sheet has no centre curve to bend along: flat parts start from the box
+    # a sheet has no centre curve to bend along: it starts from the box, or from the box
+    # mapped onto its outline (below)
     distance = _SampleDistance(samples)
     ratio = 0.0 if flat else options.bent_start
     place, start_name = _start(samples, box.rotation, box.size / scale, B, distance, ratio)
@@ -476,7 +477,7 @@ def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005):
     return place
 
 
-def _ray_hits_2d(origin, directions, a, b, chunk=2048):
+def _ray_hits_2d(origin, directions, a, b, chunk_entries=2**21):
     """Where the rays ``origin + t d`` (``d`` unit ``(k, 2)``, ``t > 0``) cross the
     segments ``a -> b`` ``(m, 2)``, ends included.
 
@@ -487,6 +488,7 @@ def _ray_hits_2d(origin, directions, a, b, chunk=2048):
     """
     e, w = b - a, a - origin
     near, far = np.full(len(directions), np.inf), np.full(len(directions), -np.inf)
+    chunk = max(1, chunk_entries // max(len(a), 1))  # rays per pass: (rays, segments) arrays of 16 MiB
     for lo in range(0, len(directions), chunk):
         d = directions[lo : lo + chunk, None, :]
         den = d[..., 0] * e[:, 1] - d[..., 1] * e[:, 0]
