@@ -67,23 +67,25 @@ def test_loss_falls_on_a_tiny_set(synchair_shards, tmp_path):
 
 def test_each_structure_decodes_to_its_own_tree(synchair_shards, tmp_path):
     """Overfit, small (benchmarks/bench_overfit.py is the full check): two structures (10 and
-    16 parts) x two geometries, decoded freely from their codes' means.
+    16 parts) x two geometries, each decoded freely from its codes' means to exactly its
+    own tree.
 
-    Before the fixes of issue 13 every shape decoded to one tree. Exactly its own tree is
-    reached on the way (step 150 with one thread) but the last slots still flip this early,
-    so the test asks for trees near their own and apart from each other.
+    Before the fixes of issue 13 every shape decoded to one tree. With boxes alone in the
+    slot matching the 16-part trees were still wrong at step 120 (HIS 0.17; exact at 150);
+    with the slots' scores they are exact from step 100, on one thread or two
+    (docs/dsgnet.md, "Slot matching").
     """
     from dsgnet.evaluate import evaluate_reconstruction
     from dsgnet.runs import load_run
 
-    options = Options(steps=300, batch_size=4, eval_every=0, checkpoint_every=300, split=None)
+    options = Options(steps=120, batch_size=4, eval_every=0, checkpoint_every=120, split=None)
     config = Config(feat=64, hidden=64, latent=32, part_hidden=64, part_channels=(8, 4), cycle=False)
     Run(synchair_shards, tmp_path / "r", options, config, log=lambda *_: None).train()
     result = evaluate_reconstruction(load_run(tmp_path / "r"), split="all", with_emd=False, workers=1)
-    his = {r["shape_id"]: r["his"] for r in result.shapes}
-    parts = {r["shape_id"]: r["parts"] for r in result.shapes}
-    assert max(his.values()) < 0.2, his
-    assert max(parts["s00_g0000"], parts["s00_g0001"]) < min(parts["s21_g0000"], parts["s21_g0001"]), parts
+    trees = {r["shape_id"]: (r["his"], r["parts"]) for r in result.shapes}
+    assert all(his == 0 for his, _ in trees.values()), trees
+    assert {sid: parts for sid, (_, parts) in trees.items()} == {"s00_g0000": 10, "s00_g0001": 10,
+                                                                 "s21_g0000": 16, "s21_g0001": 16}  # fmt: skip
     assert result.figures["cd"] < 5e-3
 
 
