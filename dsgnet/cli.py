@@ -173,7 +173,7 @@ def _train_summary(records, out, seconds, steps_run):
 @main.command()
 @click.option("--out", "out_dir", default="demo", show_default=True, type=click.Path(file_okay=False),
               help="Folder for everything the demo makes.")
-@click.option("--steps", default=400, show_default=True, type=click.IntRange(min=1),
+@click.option("--steps", default=240, show_default=True, type=click.IntRange(min=1),
               help="Training steps (about half a second each on 2 cores, twice that once the cycle joins).")
 @click.option("--workers", default=2, show_default=True, help="Processes for SynChair and preprocessing.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing.")
@@ -186,7 +186,7 @@ def demo(out_dir, steps, workers, quiet):
        preprocessed into shards (OUT/shards/), one decoded back (OUT/decoded/) and all six
        drawn from their features (OUT/shapes.png);
     3. a short DSG-Net training run on the training split (OUT/run/: checkpoint,
-       metrics.jsonl, loss.png; the cycle joins for the second half of the steps);
+       metrics.jsonl, loss.png; the cycle joins for the last third of the steps);
     4. training shapes reconstructed from their codes (each with its own tree), a mix
        (the structure of one, the geometry of another), generated and interpolated
        shapes: meshes, GLB, tree JSON and a picture each in OUT/reconstruct/, OUT/mix/,

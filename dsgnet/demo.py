@@ -15,10 +15,10 @@ from dsgnet.train import Options, Run
 from pipelines.quickstart import run_quickstart
 
 
-def run_demo(out_dir, steps=400, workers=2, log=print):
+def run_demo(out_dir, steps=240, workers=2, log=print):
     """Run the chain into ``out_dir``; returns the paths of the pictures (a dict).
 
-    The run learns the demo's training shapes, with the cycle for its second half (it
+    The run learns the demo's training shapes, with the cycle for its last third (it
     doubles the cost of a step, and it is what teaches a geometry code to decode along
     another shape's structure): reconstructions and the mix use training shapes, so they
     show what the model learned, not how it generalises from a handful of shapes.
@@ -27,7 +27,7 @@ def run_demo(out_dir, steps=400, workers=2, log=print):
     shard_dir = os.path.join(out_dir, "shards")
     run_dir = os.path.join(out_dir, "run")
     options = Options(steps=steps, batch_size=16, eval_every=max(1, steps // 4), checkpoint_every=steps, split="train",
-                      cycle_after=steps // 2)  # fmt: skip
+                      cycle_after=2 * steps // 3)  # fmt: skip
     run = Run(shard_dir, run_dir, options, Config(), resume=True, log=lambda *_: None)
     records = run.train()
     ev = [r for r in records if "eval_vertex_rms" in r]
