@@ -12,8 +12,9 @@ The paper's section 3, processed a whole batch at a time, level by level:
   parent's allowed children), leaf and relation logits; ``Dec_RvG`` turns its geometry
   feature into 10 slots, passing messages along the *predicted* relations. A box per
   slot, from both features, matches slots to the ground-truth children (Hungarian on box
-  Chamfer). Matched leaves decode their ACAP feature and centre with ``Dec_PG``,
-  conditioned on the decoded structure feature.
+  Chamfer plus each slot's existence and label scores: :func:`matching_cost`). Matched
+  leaves decode their ACAP feature and centre with ``Dec_PG``, conditioned on the
+  decoded structure feature.
 - **Losses** (per shape, summed over its nodes; the batch loss is the mean over shapes):
   existence, label, leaf, relation logits, box Chamfer, StructureNet's symmetry and
   adjacency terms on the boxes, the normalised ACAP + centre error, a vertex error
