@@ -281,7 +281,7 @@ def register(vertices, faces, options=Options(), source="part"):
     if start_name == "bent":
         options = replace(options, reverse_weight=0.0)
     radial = _radial_placement(target_v, f, box.rotation, box.size / scale, B) if flat else None
-    fine = _level(30)
+    fine = _level(options.levels[-1][0])  # the template's own level: the result is on its vertices
 
     def fold_free_fit(first):
         iterations, rigid0, rigid1 = options.fold_free_restart
