@@ -158,6 +158,31 @@ class ACAPReference:
         return M
 
     @functools.cached_property
+    def rhs_by_vertex(self):
+        """Sparse ``(3n, 9n)`` map of gradient entries to right-hand sides, rows by vertex.
+
+        Columns ``(x, y, v)``: entry ``T[x, y]`` of vertex ``v`` (:func:`gradient_entries`'s
+        layout); rows ``(v, x)``. It is :attr:`rhs_blocks` once per coordinate ``x``
+        (``kron(I_3, M)``, 71k entries for the template), rows interleaved, so that with
+        the parts as the columns of the right operand the product comes out as the
+        solve's ``(n, 3 k)`` right-hand sides, columns ``(x, part)``, without a transpose.
+        """
+        n = len(self.vertices)
+        K = sp.kron(sp.identity(3), self.rhs_blocks, format="csr")
+        order = (np.arange(3)[None, :] * n + np.arange(n)[:, None]).ravel()  # row (v, x) <- x n + v
+        K = K[order]
+        K.sort_indices()
+        return K
+
+    def rhs_by_vertex_as(self, dtype):
+        """:attr:`rhs_by_vertex` in ``dtype`` (float32 or float64), cached."""
+        dtype = np.dtype(dtype)
+        cache = self.__dict__.setdefault("_rhs_by_dtype", {})
+        if dtype not in cache:
+            cache[dtype] = self.rhs_by_vertex.astype(dtype)
+        return cache[dtype]
+
+    @functools.cached_property
     def solver(self):
         """Sparse LU of the Laplacian with vertex 0 pinned (translation fixed), built once."""
         self._check_connected()
@@ -239,22 +264,30 @@ class ACAPReference:
     def decode_columns(self, features):
         """Decoded positions of ``(k, n, 9)`` features as columns, vertex 0 at the origin.
 
-        The batched path of :func:`decode`: channels first, so every step works on whole
-        contiguous arrays (:func:`gradients_by_entry`), one product with
-        :attr:`rhs_blocks` and one solve for all ``3 k`` columns.
+        The batched path of :func:`decode`: the parts are the innermost axis, so every
+        elementwise step works on whole contiguous ``(n, k)`` arrays
+        (:func:`gradient_entries`), one product with :attr:`rhs_by_vertex` gives the
+        right-hand sides in the solve's layout and one solve serves all ``3 k`` columns.
+        ``T = R S`` and the right-hand sides are computed in :func:`work_dtype` of the
+        features (float32 for float32 features), the solve in float64.
 
         Returns
         -------
-        p : (n, 3 k) float   column ``3 s + x`` is coordinate ``x`` of part ``s``
+        p : (n, 3 k) float64   column ``k x + s`` is coordinate ``x`` of part ``s``
         """
         k, n = features.shape[:2]
-        f = np.empty((9, k, n))
-        f[...] = np.transpose(features, (2, 0, 1))  # one strided pass, cast included
-        T = gradients_by_entry(f).reshape(3 * k, 3 * n)
-        b = self.rhs_blocks @ T.T  # (n, 3k), columns (part, x)
+        dtype = work_dtype(features.dtype)
+        # channels K01, K02, K12 and the nine entries of S row-major, (vertex, part) innermost
+        channels = np.empty((12, n, k), dtype)
+        for s in range(k):  # one 2-d transpose per part: 2x faster than one 3-d transpose
+            channels[_SPREAD, :, s] = features[s].T
+        channels[[6, 9, 10]] = channels[[4, 5, 8]]  # S10 = S01, S20 = S02, S21 = S12
+        S = channels[3:].reshape((3, 3, n, k))
+        T = np.einsum("xz...,zy...->xy...", _rotation_entries(channels), S, out=np.empty_like(S))
+        b = self.rhs_by_vertex_as(dtype) @ T.reshape(9 * n, k)  # rows (v, x), columns s
         p = np.empty((n, 3 * k))
         p[0] = 0.0
-        self.solve_pinned(b[1:], out=p[1:])
+        self.solve_pinned(b.reshape(n, 3 * k)[1:], out=p[1:])
         return p
 
 
@@ -510,27 +543,35 @@ def deformation_from_features(features):
 
 #: Channels of the stretch entries ``S[x, y]``, row-major (S is symmetric).
 _STRETCH = [3, 4, 5, 4, 6, 7, 5, 7, 8]
+#: Where the nine channels go among the twelve of :meth:`ACAPReference.decode_columns`
+#: (rotation, then ``S`` row-major).
+_SPREAD = np.array([0, 1, 2, 3, 4, 5, 7, 8, 11])
 
 
-def gradients_by_entry(channels):
-    """``T = exp(K) S`` laid out for the batched decode: ``(9, k, n) -> (k, 3, 3, n)``.
+def work_dtype(dtype):
+    """The precision :func:`decode` computes ``T = R S`` and the right-hand sides in:
+    float32 for float32 and narrower floats (the features' own precision, about 1e-7;
+    float32 ``sin`` and ``cos`` are 5x faster than float64's), float64 otherwise."""
+    dtype = np.dtype(dtype)
+    return np.dtype(np.float32) if dtype.kind == "f" and dtype.itemsize <= 4 else np.dtype(np.float64)
 
-    ``channels[c, s, v]`` is feature channel ``c`` of vertex ``v`` of part ``s``; the
-    result's ``[s, x, y, v]`` is ``T[x, y]`` of that vertex, so that the transpose of
-    ``reshape(3 k, 3 n)`` is the right operand of :attr:`ACAPReference.rhs_blocks` and
-    the right-hand sides come out with columns ``(part, x)``, the order of the decoded
-    ``(k, n, 3)`` positions (the vertex index stays innermost: a strided write with
-    short rows was 4x slower).
+
+def gradient_entries(channels, out=None):
+    """``T = exp(K) S`` of channels-first features, entry by entry: ``(9, ...) -> (3, 3, ...)``.
+
+    ``channels[c]`` is feature channel ``c`` (a contiguous array of any shape, e.g.
+    ``(vertices, parts)`` in the batched decode); ``out[x, y]`` is ``T[x, y]``, in the
+    channels' dtype (float32 or float64).
     """
-    k, n = channels.shape[1:]
-    out = np.empty((k, 3, 3, n))
-    S = channels[_STRETCH].reshape(3, 3, k, n)
-    np.einsum("xz...,zy...->xy...", _rotation_entries(channels), S, out=out.transpose(1, 2, 0, 3))
-    return out
+    S = channels[_STRETCH].reshape((3, 3) + channels.shape[1:])
+    if out is None:
+        out = np.empty_like(S)
+    return np.einsum("xz...,zy...->xy...", _rotation_entries(channels), S, out=out)
 
 
 def _rotation_entries(channels):
-    """Rodrigues' rotations ``exp(K)`` of channels-first features: ``(9, ...) -> (3, 3, ...)``.
+    """Rodrigues' rotations ``exp(K)`` of channels-first features: ``(c, ...) -> (3, 3, ...)``
+    (channels 0-2 read: K01, K02, K12; float32 or float64).
 
     ``R = cos(t) I + sin(t)/t [w]x + (1 - cos t)/t^2 w w^T``, written with the half angle
     (``sin t = 2 s c``, ``1 - cos t = 2 s^2``, ``s, c = sin, cos(t/2)``), which has no
@@ -539,30 +580,44 @@ def _rotation_entries(channels):
     3x3 products); the product with ``S`` is one ``einsum`` (3x faster than its 45
     elementwise operations).
     """
-    wx, wy, wz = -channels[2], channels[1], -channels[0]
-    t = np.sqrt(wx * wx + wy * wy + wz * wz)
-    s = np.sin(0.5 * t)
-    inv_t = 1.0 / np.maximum(t, 1e-300)
-    a = 2.0 * s * np.cos(0.5 * t) * inv_t
-    b = 2.0 * (s * inv_t) ** 2
-    w = (wx, wy, wz)
-    bw = (b * wx, b * wy, b * wz)
-    R = np.empty((3, 3) + wx.shape)
-    for i in range(3):
-        for j in range(i, 3):
-            np.multiply(bw[i], w[j], out=R[i, j])
-            if j > i:
-                R[j, i] = R[i, j]
-    c = 1.0 - 2.0 * s * s
-    for i in range(3):
-        R[i, i] += c
-    awx, awy, awz = a * wx, a * wy, a * wz  # sin(t)/t [w]x
-    R[0, 1] -= awz
-    R[1, 0] += awz
-    R[0, 2] += awy
-    R[2, 0] -= awy
-    R[1, 2] -= awx
-    R[2, 1] += awx
+    dtype = channels.dtype
+    one = dtype.type(1.0)
+    k0, k1, k2 = channels[0], channels[1], channels[2]  # K01 = -w_z, K02 = w_y, K12 = -w_x
+    t = k0 * k0
+    t += k1 * k1
+    t += k2 * k2
+    np.sqrt(t, out=t)
+    h = t * dtype.type(0.5)
+    s = np.sin(h)
+    cos_h = np.cos(h, out=h)
+    inv_t = np.add(t, np.finfo(dtype).tiny, out=t)  # t unchanged unless t = 0 (3x cheaper than a maximum)
+    np.divide(one, inv_t, out=inv_t)
+    st = np.multiply(s, inv_t, out=inv_t)  # sin(t/2) / t
+    a = st * cos_h
+    a += a  # sin(t) / t
+    b = st * st
+    b += b  # (1 - cos t) / t^2
+    c = np.multiply(s, s, out=s)
+    c *= dtype.type(-2.0)
+    c += one  # cos t
+    # R = c I + b w w^T + a K, entry by entry (w_x w_y = -K12 K02, w_x w_z = K12 K01,
+    # w_y w_z = -K02 K01; w_x^2 = K12^2, ...)
+    R = np.empty((3, 3) + k0.shape, dtype)
+    bk0, bk2 = b * k0, b * k2
+    nbk1 = np.multiply(b, k1, out=b)
+    np.negative(nbk1, out=nbk1)
+    for i, (bk, k) in enumerate(((bk2, k2), (nbk1, k1), (bk0, k0))):
+        np.multiply(bk, k, out=R[i, i])
+        if i == 1:
+            np.subtract(c, R[i, i], out=R[i, i])
+        else:
+            R[i, i] += c
+    ak = np.empty_like(k0)
+    for i, j, bk, k, kr in ((0, 1, nbk1, k2, k0), (0, 2, bk0, k2, k1), (1, 2, nbk1, k0, k2)):
+        m = np.multiply(bk, k, out=R[j, i])  # b w_i w_j
+        np.multiply(a, kr, out=ak)  # a K[i, j]
+        np.add(m, ak, out=R[i, j])
+        m -= ak
     return R
 
 
@@ -671,7 +726,10 @@ def decode(features, reference=None, center=None, chunk=4):
     Parameters
     ----------
     features : (n, 9) or (k, n, 9) float
-      One part or a batch of parts on the same reference mesh.
+      One part or a batch of parts on the same reference mesh. float32 (or float16)
+      features are decoded with ``T = R S`` and the right-hand sides in float32 (within
+      1e-7 of the diagonal of their float64 decode, the features' own precision; 1.4x
+      faster), float64 ones in float64; the solve and the result are float64.
     reference : Template, ACAPReference or (vertices, faces), optional
       The mesh the features are relative to; default the template box.
     center : (3,) or (k, 3) float, optional
@@ -706,9 +764,9 @@ def decode(features, reference=None, center=None, chunk=4):
         if not np.isfinite(part).all():  # chunk by chunk, while it is in cache
             raise InputError("features", "contain NaN or infinite values")
         k = len(part)
-        p = ref.decode_columns(part).reshape(n, k, 3)  # [vertex, part, x]
-        shift = centers[lo : lo + k] - (mean @ p.reshape(n, 3 * k)).reshape(k, 3)  # a BLAS product, not a strided mean
-        np.add(p.transpose(1, 0, 2), shift[:, None, :], out=out[lo : lo + k])
+        p = ref.decode_columns(part)  # (n, 3k): [vertex, (x, part)]
+        shift = centers[lo : lo + k].T - (mean @ p).reshape(3, k)  # a BLAS product, not a strided mean
+        np.add(p.reshape(n, 3, k).transpose(2, 0, 1), shift.T[:, None, :], out=out[lo : lo + k])
     return out[0] if single else out
 
 

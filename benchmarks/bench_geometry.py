@@ -41,6 +41,16 @@ def timed(fn):
     return time.process_time() - cpu, time.perf_counter() - wall
 
 
+def interleaved(fns, rounds):
+    """Best ``(cpu, wall)`` of each function over ``rounds`` rounds that call them in turn
+    (a baseline and the new code see the same load)."""
+    best = [(np.inf, np.inf)] * len(fns)
+    for _ in range(rounds):
+        for i, fn in enumerate(fns):
+            best[i] = min(best[i], timed(fn))
+    return best
+
+
 def _rss():
     with open("/proc/self/statm") as fh:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
@@ -58,34 +68,75 @@ def decode_superlu(ref, features, chunk=8):
     return out
 
 
+def _rotations_before(channels):
+    """Rodrigues as the numpy decode had it before float32 work (float64, a ``maximum``)."""
+    wx, wy, wz = -channels[2], channels[1], -channels[0]
+    t = np.sqrt(wx * wx + wy * wy + wz * wz)
+    s = np.sin(0.5 * t)
+    inv_t = 1.0 / np.maximum(t, 1e-300)
+    a = 2.0 * s * np.cos(0.5 * t) * inv_t
+    b = 2.0 * (s * inv_t) ** 2
+    w, bw = (wx, wy, wz), (b * wx, b * wy, b * wz)
+    R = np.empty((3, 3) + wx.shape)
+    for i in range(3):
+        for j in range(i, 3):
+            np.multiply(bw[i], w[j], out=R[i, j])
+            R[j, i] = R[i, j]
+        R[i, i] += 1.0 - 2.0 * s * s
+    aw = (a * wx, a * wy, a * wz)
+    for i, j, c in ((0, 1, 2), (0, 2, 1), (1, 2, 0)):
+        sign = 1.0 if (i, j) == (0, 2) else -1.0
+        R[i, j] += sign * aw[c]
+        R[j, i] -= sign * aw[c]
+    return R
+
+
+def decode_numpy_before(ref, features, chunk=4):
+    """Baseline: the numpy decode before this change (float64 throughout, parts outermost
+    ``(9, k, n)``, ``T`` written transposed for :attr:`rhs_blocks`, columns (part, x))."""
+    k_all, n = features.shape[:2]
+    out = np.empty((k_all, n, 3))
+    mean = np.full(n, 1.0 / n)
+    for lo in range(0, k_all, chunk):
+        part = features[lo : lo + chunk]
+        assert np.isfinite(part).all()
+        k = len(part)
+        f = np.empty((9, k, n))
+        f[...] = np.transpose(part, (2, 0, 1))
+        T = np.empty((k, 3, 3, n))
+        S = f[[3, 4, 5, 4, 6, 7, 5, 7, 8]].reshape(3, 3, k, n)
+        np.einsum("xz...,zy...->xy...", _rotations_before(f), S, out=T.transpose(1, 2, 0, 3))
+        b = ref.rhs_blocks @ T.reshape(3 * k, 3 * n).T
+        p = np.empty((n, 3 * k))
+        p[0] = 0.0
+        ref.solve_pinned(b[1:], out=p[1:])
+        p = p.reshape(n, k, 3)
+        shift = ref.vertices.mean(axis=0) - (mean @ p.reshape(n, 3 * k)).reshape(k, 3)
+        np.add(p.transpose(1, 0, 2), shift[:, None, :], out=out[lo : lo + k])
+    return out
+
+
 def decode_torch_before(decoder, features):
-    """Baseline: the torch decode before entry-by-entry gradients (one broadcast
-    ``(3, 3, 3, B, n)`` product for ``T = R S``, rows (x, part), the pinned rows
-    concatenated back), chunks of ``decoder.chunk`` parts; same result."""
+    """Baseline: the torch decode before this change (the same entries of ``T``, rows
+    (part, x), transposed for the 24k-entry :attr:`rhs_blocks`; columns (part, x))."""
     import torch
 
-    from dsgnet.acap_torch import _STRETCH
+    from dsgnet.acap_torch import _gradient_entries
 
     out = []
+    blocks = decoder.reference.rhs_blocks.astype(torch.empty((), dtype=features.dtype).numpy().dtype)
     for lo in range(0, len(features), decoder.chunk):
         x = features[lo : lo + decoder.chunk]
         B, n = x.shape[:2]
-        f = x.permute(2, 0, 1).contiguous()
-        wx, wy, wz = -f[2], f[1], -f[0]
-        t = torch.sqrt(wx * wx + wy * wy + wz * wz + 1e-24)
-        s = torch.sin(0.5 * t)
-        a, b, c = 2.0 * s * torch.cos(0.5 * t) / t, 2.0 * (s / t) ** 2, 1.0 - 2.0 * s * s
-        bx, by, bz = b * wx, b * wy, b * wz
-        bxy, bxz, byz = bx * wy, bx * wz, by * wz
-        ax, ay, az = a * wx, a * wy, a * wz
-        R = torch.stack([c + bx * wx, bxy - az, bxz + ay, bxy + az, c + by * wy, byz - ax, bxz - ay, byz + ax,
-                         c + bz * wz]).reshape((3, 3) + f.shape[1:])  # fmt: skip
-        T = (R[:, :, None] * f[_STRETCH].reshape((3, 3) + f.shape[1:])[None]).sum(1)
-        T = T.permute(0, 2, 1, 3).reshape(3 * B, 3 * n)
-        rhs = torch.from_numpy(decoder.reference.rhs_blocks.astype(np.float64) @ T.double().T.numpy())
-        p = torch.cat([torch.zeros_like(rhs[:1]), torch.from_numpy(decoder.reference.solve_pinned(rhs[1:].numpy()))])
-        p = (p - p.mean(dim=0, keepdim=True) + decoder.reference_mean.double().repeat_interleave(B)[None]).to(x.dtype)
-        out.append(p.reshape(n, 3, B).permute(2, 0, 1))
+        T = torch.stack(_gradient_entries(x.permute(2, 0, 1)), dim=1).reshape(3 * B, 3 * n)
+        b = blocks @ np.ascontiguousarray(T.T.numpy())
+        p = np.empty((n, 3 * B))
+        p[0] = 0.0
+        decoder.reference.solve_pinned(b[1:], out=p[1:])
+        p = torch.as_tensor(p, dtype=x.dtype)
+        target = decoder.reference_mean.to(p).expand(B, 3)
+        p = p + (target.reshape(1, 3 * B) - p.mean(dim=0, keepdim=True))
+        out.append(p.reshape(n, B, 3).permute(1, 0, 2))
     return torch.cat(out)
 
 
@@ -117,6 +168,7 @@ def encode_per_vertex(reference, faces, deformed):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--parts", type=int, default=1000, help="parts in the batched decode")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of each batched decode")
     args = parser.parse_args()
 
     print("== template caches (one-time, per process)")
@@ -152,6 +204,8 @@ def main():
     print("== decode one part, after the factorisation, single thread")
     features = acap.encode(v, f, part)
     rhs = np.ascontiguousarray(ref.rhs(acap.deformation_from_features(features)[None])[1:])
+    rhs_batch = np.ascontiguousarray(np.tile(rhs, (1, 4)))
+    out_batch = np.empty_like(rhs_batch)
     t_dec = best_of(lambda: acap.decode(features))
     t_floor = best_of(lambda: solver.solve(rhs))
     t_chol = best_of(lambda: ref.solve_pinned(rhs, backend="cholesky"))
@@ -159,21 +213,45 @@ def main():
     print(f"  one pair of triangular solves (3 right-hand sides): SuperLU {t_floor * 1e3:.2f} ms, "
           f"Cholesky {t_chol * 1e3:.2f} ms -> decode / Cholesky solve = {t_dec / t_chol:.2f}")  # fmt: skip
 
-    print(f"== batched decode of {args.parts} parts (CPU seconds of this process, wall in brackets)")
+    print(f"== batched decode of {args.parts} parts (CPU seconds of this process, wall in brackets; "
+          f"best of {args.rounds} rounds, new and baseline interleaved)")  # fmt: skip
     batch = np.repeat(features[None], args.parts, axis=0)
     batch[:, :, :3] *= np.linspace(0.2, 1.0, args.parts)[:, None, None]  # distinct parts
     batch = batch.astype(np.float32)  # as stored in shards
-    t_np, w_np = timed(lambda: acap.decode(batch))
+    batch64 = batch.astype(np.float64)
+    diag = np.linalg.norm(np.ptp(part, axis=0))
+    (t_np, w_np), (t_before, w_before), (t_np64, w_np64) = interleaved(
+        [lambda: acap.decode(batch), lambda: decode_numpy_before(ref, batch), lambda: acap.decode(batch64)], args.rounds
+    )
     t_old, w_old = timed(lambda: decode_superlu(ref, batch))
-    same = np.abs(acap.decode(batch[:16]) - decode_superlu(ref, batch[:16])).max()
-    tracemalloc.start()
-    acap.decode(batch[:64])
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    print(f"  numpy, Cholesky      {t_np / args.parts * 1e3:.3f} ms/part ({w_np / args.parts * 1e3:.3f})   (target <= 0.7)")
-    print(f"  numpy, before        {t_old / args.parts * 1e3:.3f} ms/part ({w_old / args.parts * 1e3:.3f})   "
-          f"baseline: same T, then the 340k-entry rhs operator and SuperLU 4-column solves; same result to {same:.1e}")  # fmt: skip
-    print(f"  memory: peak {peak / 2**20:.0f} MiB of numpy temporaries decoding 64 parts (factors above)")
+    same = np.abs(acap.decode(batch[:16]) - decode_numpy_before(ref, batch[:16])).max() / diag
+    same64 = np.abs(acap.decode(batch64[:16]) - decode_numpy_before(ref, batch64[:16])).max() / diag
+    same_lu = np.abs(acap.decode(batch64[:16]) - decode_superlu(ref, batch[:16])).max() / diag
+    peaks = []
+    for fn in (acap.decode, lambda f: decode_numpy_before(ref, f)):
+        tracemalloc.start()
+        fn(batch[:64])
+        peaks.append(tracemalloc.get_traced_memory()[1] / 2**20)
+        tracemalloc.stop()
+    operators = sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes
+                    for m in (ref.rhs_by_vertex_as(np.float32), ref.rhs_by_vertex_as(np.float64)))  # fmt: skip
+
+    def per_part(t, w):
+        return f"{t / args.parts * 1e3:.3f} ms/part ({w / args.parts * 1e3:.3f})"
+
+    print(f"  numpy float32        {per_part(t_np, w_np)}   (target <= 0.7) T = R S and the right-hand sides in "
+          f"float32, the solve in float64; {same:.1e} of the diagonal from the float64 decode")  # fmt: skip
+    print(f"  numpy float32 before {per_part(t_before, w_before)}   baseline: float64 throughout, parts outermost, "
+          f"T transposed for the 24k-entry rhs_blocks; ratio {t_before / t_np:.2f}")  # fmt: skip
+    print(f"  numpy float64        {per_part(t_np64, w_np64)}   float64 features: float64 throughout, "
+          f"same result as before to {same64:.1e} of the diagonal; ratio to before {t_before / t_np64:.2f}")  # fmt: skip
+    print(f"  numpy, SuperLU       {per_part(t_old, w_old)}   older baseline: float64 T, the 340k-entry rhs "
+          f"operator and SuperLU 4-column solves; same result to {same_lu:.1e}")  # fmt: skip
+    t_solve = best_of(lambda: ref.solve_pinned(rhs_batch, out=out_batch), repeat=5) / 4
+    print(f"  floor: the Cholesky solve of 4 parts' 12 columns {t_solve * 1e3:.3f} ms/part (wall, best of 5)")
+    print(f"  memory: peak {peaks[0]:.1f} MiB of numpy temporaries and output decoding 64 parts "
+          f"({peaks[1]:.1f} MiB before; the output alone {64 * len(v) * 3 * 8 / 2**20:.1f} MiB); "
+          f"rhs_by_vertex float32 + float64 {operators / 2**20:.1f} MiB, Cholesky factor above")  # fmt: skip
     try:
         import torch
 
@@ -184,15 +262,15 @@ def main():
         for dtype in (torch.float32, torch.float64):
             x = torch.tensor(batch, dtype=dtype)
             with torch.no_grad():
-                t_torch, w_torch = timed(lambda: decoder(x))
-                t_before, w_before = timed(lambda x=x: decode_torch_before(decoder, x))
-                same = (decoder(x[:16]) - decode_torch_before(decoder, x[:16])).abs().max().item()
+                (t_torch, w_torch), (t_tb, w_tb) = interleaved(
+                    [lambda x=x: decoder(x), lambda x=x: decode_torch_before(decoder, x)], args.rounds
+                )
+                same = (decoder(x[:16]) - decode_torch_before(decoder, x[:16])).abs().max().item() / diag
             name = str(dtype)[6:]
-            print(f"  torch {name:7s}        {t_torch / args.parts * 1e3:.3f} ms/part "
-                  f"({w_torch / args.parts * 1e3:.3f})   CPU, all {args.parts} in one call (chunks of {decoder.chunk})")
-            print(f"  torch {name:7s} before {t_before / args.parts * 1e3:.3f} ms/part "
-                  f"({w_before / args.parts * 1e3:.3f})   baseline: one broadcast product for T = R S; "
-                  f"same result to {same:.1e}; ratio {t_before / t_torch:.2f}")  # fmt: skip
+            print(f"  torch {name:7s}        {per_part(t_torch, w_torch)}   CPU, all {args.parts} in one call "
+                  f"(chunks of {decoder.chunk})")  # fmt: skip
+            print(f"  torch {name:7s} before {per_part(t_tb, w_tb)}   baseline: rows (part, x), T transposed for "
+                  f"rhs_blocks; same result to {same:.1e} of the diagonal; ratio {t_tb / t_torch:.2f}")  # fmt: skip
     except ImportError:
         print("  torch  not installed")
 

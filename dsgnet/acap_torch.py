@@ -119,7 +119,7 @@ class ACAPDecoder(torch.nn.Module):
             raise ValueError(f"unknown backend {backend!r}")
         self.reference = as_reference(reference)
         self.backend = backend
-        self._rhs = SparseOperator(self.reference.rhs_blocks)
+        self._rhs = SparseOperator(self.reference.rhs_by_vertex)
         self.register_buffer(
             "reference_mean",
             torch.as_tensor(self.reference.vertices.mean(axis=0)),
@@ -139,13 +139,14 @@ class ACAPDecoder(torch.nn.Module):
             c = None if center is None else center.reshape(B, 3)
             parts = range(0, B, self.chunk)
             return torch.cat([self(features[i : i + self.chunk], None if c is None else c[i : i + self.chunk]) for i in parts])
-        # rows (part, x), columns (y, vertex): the layout of acapkit's batched decode
-        T = torch.stack(_gradient_entries(features.permute(2, 0, 1)), dim=1).reshape(3 * B, 3 * n)
-        b = self._rhs(T.T)  # (n, 3B), columns (part, x)
+        # (vertex, part) innermost, as acapkit's batched decode: entries (x, y, vertex, part)
+        # are the right operand of rhs_by_vertex and the right-hand sides come out (vertex, (x, part))
+        T = torch.stack(_gradient_entries(features.permute(2, 1, 0))).reshape(9 * n, B)
+        b = self._rhs(T).reshape(n, 3 * B)
         p = _PinnedSolve.apply(b, self)
         target = self.reference_mean.to(p).expand(B, 3) if center is None else center.reshape(B, 3)
-        p = p + (target.reshape(1, 3 * B) - p.mean(dim=0, keepdim=True))  # one pass over p
-        return p.reshape(n, B, 3).permute(1, 0, 2)
+        p = p + (target.T.reshape(1, 3 * B) - p.mean(dim=0, keepdim=True))  # one pass over p
+        return p.reshape(n, 3, B).permute(2, 0, 1)
 
     def _use_dense(self, device):
         return self.backend == "dense" or (self.backend == "auto" and device.type != "cpu")

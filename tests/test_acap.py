@@ -143,6 +143,18 @@ def test_batch_decode_equals_single():
     assert np.allclose(acap.decode(parts, chunk=2), acap.decode(parts, chunk=64))
 
 
+def test_float32_features_decode_in_float32_within_their_precision():
+    f = np.stack([acap.encode(T.vertices, T.faces, deform.twist(bar(), a)) for a in (0.5, 3.0, 6.0)])
+    assert acap.work_dtype(np.float16) == acap.work_dtype(np.float32) == np.float32
+    assert acap.work_dtype(np.float64) == np.float64
+    for dtype in (np.float32, np.float16):
+        low = f.astype(dtype)
+        exact = acap.decode(low.astype(np.float64))  # the same numbers, float64 work
+        got = acap.decode(low)
+        assert got.dtype == np.float64
+        assert np.abs(got - exact).max() < 1e-6 * np.linalg.norm(np.ptp(exact[0], axis=0)), dtype
+
+
 def test_pinned_solve_in_column_chunks_equals_one_solve(rng):
     ref = T.acap
     b = rng.normal(size=(len(T.vertices) - 1, 2 * acap.SOLVE_COLUMNS + 1))
@@ -162,11 +174,17 @@ def test_cholesky_solve_equals_superlu_for_many_columns(rng):
 def test_batched_rhs_equals_the_per_edge_operator(rng):
     ref = T.acap
     feats = acap.IDENTITY_FEATURE + rng.normal(scale=0.3, size=(5, len(T.vertices), 9))
-    blocks = acap.gradients_by_entry(np.ascontiguousarray(feats.transpose(2, 0, 1)))
-    b = ref.rhs_blocks @ blocks.reshape(15, -1).T  # columns (part, coordinate)
-    expected = ref.rhs(acap.deformation_from_features(feats))  # columns (part, coordinate)
+    grads = acap.deformation_from_features(feats)  # (part, vertex, x, y)
+    expected = ref.rhs(grads)  # columns (part, coordinate)
+    b = ref.rhs_blocks @ grads.transpose(3, 1, 0, 2).reshape(-1, 15)  # rows (y, vertex), columns (part, x)
     assert np.abs(b - expected).max() < 1e-13
     assert ref.rhs_blocks.nnz < ref.rhs_operator.nnz / 10
+    # the batched decode's layout: entries (x, y, vertex, part), rows (vertex, x), columns part
+    entries = acap.gradient_entries(np.ascontiguousarray(feats.transpose(2, 1, 0)))
+    assert np.abs(entries - grads.transpose(2, 3, 1, 0)).max() < 1e-15
+    by_vertex = ref.rhs_by_vertex @ entries.reshape(-1, 5)
+    assert np.abs(by_vertex.reshape(-1, 3, 5).transpose(0, 2, 1).reshape(-1, 15) - expected).max() < 1e-13
+    assert ref.rhs_by_vertex.nnz == 3 * ref.rhs_blocks.nnz
 
 
 def test_rotations_at_zero_and_near_pi_match_rodrigues(rng):
