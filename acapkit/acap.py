@@ -264,9 +264,8 @@ class ACAPReference:
     def decode_columns(self, features):
         """Decoded positions of ``(k, n, 9)`` features as columns, vertex 0 at the origin.
 
-        The batched path of :func:`decode`: the parts are the innermost axis, so every
-        elementwise step works on whole contiguous ``(n, k)`` arrays
-        (:func:`gradient_entries`), one product with :attr:`rhs_by_vertex` gives the
+        The batched path of :func:`decode`: ``T`` with the parts innermost
+        (:func:`batch_gradient_entries`), one product with :attr:`rhs_by_vertex` gives the
         right-hand sides in the solve's layout and one solve serves all ``3 k`` columns.
         ``T = R S`` and the right-hand sides are computed in :func:`work_dtype` of the
         features (float32 for float32 features), the solve in float64.
@@ -276,15 +275,8 @@ class ACAPReference:
         p : (n, 3 k) float64   column ``k x + s`` is coordinate ``x`` of part ``s``
         """
         k, n = features.shape[:2]
-        dtype = work_dtype(features.dtype)
-        # channels K01, K02, K12 and the nine entries of S row-major, (vertex, part) innermost
-        channels = np.empty((12, n, k), dtype)
-        for s in range(k):  # one 2-d transpose per part: 2x faster than one 3-d transpose
-            channels[_SPREAD, :, s] = features[s].T
-        channels[[6, 9, 10]] = channels[[4, 5, 8]]  # S10 = S01, S20 = S02, S21 = S12
-        S = channels[3:].reshape((3, 3, n, k))
-        T = np.einsum("xz...,zy...->xy...", _rotation_entries(channels), S, out=np.empty_like(S))
-        b = self.rhs_by_vertex_as(dtype) @ T.reshape(9 * n, k)  # rows (v, x), columns s
+        T = batch_gradient_entries(features)  # (3, 3, n, k)
+        b = self.rhs_by_vertex_as(T.dtype) @ T.reshape(9 * n, k)  # rows (v, x), columns s
         p = np.empty((n, 3 * k))
         p[0] = 0.0
         self.solve_pinned(b.reshape(n, 3 * k)[1:], out=p[1:])
@@ -554,6 +546,24 @@ def work_dtype(dtype):
     float32 ``sin`` and ``cos`` are 5x faster than float64's), float64 otherwise."""
     dtype = np.dtype(dtype)
     return np.dtype(np.float32) if dtype.kind == "f" and dtype.itemsize <= 4 else np.dtype(np.float64)
+
+
+def batch_gradient_entries(features):
+    """``T = exp(K) S`` of a batch in the batched decode's layout: ``(k, n, 9) -> (3, 3, n, k)``.
+
+    ``[x, y, v, s]`` is ``T[x, y]`` of vertex ``v`` of part ``s``, in :func:`work_dtype`
+    of the features: the parts innermost, so that every elementwise step works on whole
+    contiguous ``(n, k)`` arrays and ``reshape(9 n, k)`` is the right operand of
+    :attr:`ACAPReference.rhs_by_vertex`.
+    """
+    k, n = features.shape[:2]
+    # channels K01, K02, K12 and the nine entries of S row-major
+    channels = np.empty((12, n, k), work_dtype(features.dtype))
+    for s in range(k):  # one 2-d transpose per part: 2x faster than one 3-d transpose
+        channels[_SPREAD, :, s] = features[s].T
+    channels[[6, 9, 10]] = channels[[4, 5, 8]]  # S10 = S01, S20 = S02, S21 = S12
+    S = channels[3:].reshape((3, 3, n, k))
+    return np.einsum("xz...,zy...->xy...", _rotation_entries(channels), S, out=np.empty_like(S))
 
 
 def gradient_entries(channels, out=None):

@@ -6,6 +6,10 @@ pinned, re-centred to the part centre. The operators come from acapkit's
 :class:`~acapkit.acap.ACAPReference` (nothing geometric is re-derived here) and the
 module is tested against the numpy decode.
 
+Without a gradient to keep (inference, ``torch.no_grad``) on the CPU, ``T`` comes from
+acapkit's numpy kernels (:func:`acapkit.acap.batch_gradient_entries`, 2x faster than the
+torch ops); with one, from torch ops in the same layout (tested against each other).
+
 The solve is linear with a symmetric matrix, so its backward pass is the same solve
 applied to the incoming gradient. On CPU it uses acapkit's cached sparse Cholesky
 (:attr:`~acapkit.acap.ACAPReference.cholesky`, all of a batch's columns in one solve);
@@ -17,6 +21,7 @@ import warnings
 import numpy as np
 import torch
 
+from acapkit import acap
 from acapkit.acap import as_reference
 
 #: Channels of the stretch entries ``S[x, y]``, row-major (S is symmetric).
@@ -141,7 +146,10 @@ class ACAPDecoder(torch.nn.Module):
             return torch.cat([self(features[i : i + self.chunk], None if c is None else c[i : i + self.chunk]) for i in parts])
         # (vertex, part) innermost, as acapkit's batched decode: entries (x, y, vertex, part)
         # are the right operand of rhs_by_vertex and the right-hand sides come out (vertex, (x, part))
-        T = torch.stack(_gradient_entries(features.permute(2, 1, 0))).reshape(9 * n, B)
+        if features.device.type == "cpu" and not (torch.is_grad_enabled() and features.requires_grad):
+            T = torch.from_numpy(acap.batch_gradient_entries(features.detach().numpy())).reshape(9 * n, B)
+        else:
+            T = torch.stack(_gradient_entries(features.permute(2, 1, 0))).reshape(9 * n, B)
         b = self._rhs(T).reshape(n, 3 * B)
         p = _PinnedSolve.apply(b, self)
         target = self.reference_mean.to(p).expand(B, 3) if center is None else center.reshape(B, 3)

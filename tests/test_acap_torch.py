@@ -71,3 +71,14 @@ def test_large_batches_are_decoded_in_chunks_with_the_same_result():
     x = torch.tensor(f, requires_grad=True)
     ACAPDecoder(chunk=5)(x).sum().backward()
     assert torch.isfinite(x.grad).all()
+
+
+def test_no_grad_decode_with_numpy_entries_equals_the_differentiable_one():
+    f = sample_features()
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
+        x = torch.tensor(f, dtype=dtype)
+        with torch.no_grad():
+            fast = ACAPDecoder()(x)  # T by acapkit's numpy kernels
+        graph = ACAPDecoder()(x.clone().requires_grad_(True))  # T by torch ops
+        assert fast.dtype == dtype and graph.requires_grad
+        assert (fast - graph.detach()).abs().max().item() < tol
