@@ -89,9 +89,10 @@ class Config:
     # part VAE's condition (0: none); see docs/dsgnet.md, "Why every tree came out the same".
     structure_grad_geometry: float = 0.0
     # Dec_RvG's slots are told the structure decoder's existence and label of each slot (the
-    # paper, section 3.3). Off: measured, it mixed better without the cycle and made the
-    # trees less stable (docs/dsgnet.md, "The cycle's reconstructions")
-    slot_labels: bool = False
+    # paper, section 3.3), so a geometry code read along another structure gives each slot
+    # the geometry of its part, not of whatever that code kept in the slot (docs/dsgnet.md,
+    # "Slot labels for the geometry decoder")
+    slot_labels: bool = True
     # Weight of the slots' existence and label scores in the Hungarian matching (0: boxes
     # only, StructureNet's); see matching_cost
     match_scores: float = 1.0
@@ -106,6 +107,7 @@ class Config:
     def from_json(cls, d):
         d = dict(d)
         d["part_channels"] = tuple(d["part_channels"])
+        d.setdefault("slot_labels", False)  # checkpoints written before the switch had none
         return cls(**d)
 
 
