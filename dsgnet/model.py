@@ -10,7 +10,8 @@ The paper's section 3, processed a whole batch at a time, level by level:
 - **Decoding** (top-down, teacher-forced in training). ``Dec_RvS`` turns a parent's
   structure feature into 10 child slots with existence, label (restricted to the
   parent's allowed children), leaf and relation logits; ``Dec_RvG`` turns its geometry
-  feature into 10 slots, passing messages along the *predicted* relations. A box per
+  feature into 10 slots, told each slot's predicted existence and label, passing
+  messages along the *predicted* relations. A box per
   slot, from both features, matches slots to the ground-truth children (Hungarian on box
   Chamfer plus each slot's existence and label scores: :func:`matching_cost`). Matched
   leaves decode their ACAP feature and centre with ``Dec_PG``, conditioned on the
