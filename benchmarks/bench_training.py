@@ -5,7 +5,10 @@
 Measures optimiser steps (forward, backward, Adam) on the train split at the default
 network size: shapes/s of the batched path with and without the cycle, of the per-shape
 recursion (the authors' way; no cycle, which it does not implement), their ratio, and
-the process's peak memory. Without --shards it first builds shards of 48 SynChair
+the process's peak memory. The batched rows run twice: first with glibc's default
+allocation (large blocks unmapped when freed, so each step faults in fresh pages), then
+with ``dsgnet.memory.retain_freed_memory`` as training uses it; their ratio is the
+gain. Without --shards it first builds shards of 48 SynChair
 shapes (every 9th structure, 8 geometries) in a temporary folder (a few minutes).
 """
 
@@ -18,7 +21,7 @@ import time
 import torch
 
 from acapkit import synchair
-from dsgnet import reference
+from dsgnet import memory, reference
 from dsgnet.data import TreeDataset, collate
 from dsgnet.model import Config, DSGNet
 from dsgnet.train import batch_indices, pair_items
@@ -33,11 +36,13 @@ def build_shards(folder):
 
 
 def time_steps(step, steps):
+    """Seconds a step, and page faults and kernel seconds a step, after a warm-up step."""
     step(0)  # warm-up: caches, factorisations, allocator
-    t = time.perf_counter()
+    r, t = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     for s in range(1, steps + 1):
         step(s)
-    return (time.perf_counter() - t) / steps
+    elapsed, r2 = time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF)
+    return elapsed / steps, (r2.ru_minflt - r.ru_minflt) / steps, (r2.ru_stime - r.ru_stime) / steps
 
 
 def main():
@@ -80,24 +85,30 @@ def main():
 
     print(f"{len(data)} training shapes, {parts:.1f} parts per shape, batch {B}, {n_params / 1e6:.1f}M parameters, "
           f"{torch.get_num_threads()} threads")  # fmt: skip
-    model.config.cycle = False
-    t_plain = time_steps(batched(False), args.steps)
-    model.config.cycle = True
-    t_cycle = time_steps(batched(True), args.steps)
+    rows = {}
+    for allocation in ("glibc default", "retained"):
+        if allocation == "retained":
+            memory.retain_freed_memory()
+        for cycle in (False, True):
+            model.config.cycle = cycle
+            rows[allocation, cycle] = time_steps(batched(cycle), args.steps)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+        print(f"peak memory (process RSS) after the {allocation} rows: {peak:.2f} GB")
     # the reference path gets no vertex loss here (an empty mask) and no cycle: a lower bound on its cost
     model.config.cycle = False
-    t_ref = time_steps(per_shape, args.reference_steps)
-    model.config.cycle = False
-    t_plain_novertex = time_steps(lambda s: _novertex_step(model, opt, items_of(s)), args.steps)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
-    print(f"{'path':<44}{'s/step':>9}{'shapes/s':>10}")
-    print(f"{'batched, cycle on (the default)':<44}{t_cycle:>9.2f}{B / t_cycle:>10.1f}")
-    print(f"{'batched, no cycle':<44}{t_plain:>9.2f}{B / t_plain:>10.1f}")
-    print(f"{'batched, no cycle, no vertex loss':<44}{t_plain_novertex:>9.2f}{B / t_plain_novertex:>10.1f}")
-    print(f"{'per shape (reference), no cycle, no vertex':<44}{t_ref:>9.2f}{B / t_ref:>10.1f}")
+    t_ref = time_steps(per_shape, args.reference_steps)[0]
+    t_plain_novertex = time_steps(lambda s: _novertex_step(model, opt, items_of(s)), args.steps)[0]
+    print(f"{'path':<44}{'allocation':>15}{'s/step':>9}{'shapes/s':>10}{'faults/step':>13}{'kernel s':>10}")
+    for (allocation, cycle), (t, faults, kernel) in sorted(rows.items(), key=lambda kv: (not kv[0][1], kv[0][0])):
+        name = "batched, cycle on (the default)" if cycle else "batched, no cycle"
+        print(f"{name:<44}{allocation:>15}{t:>9.2f}{B / t:>10.1f}{faults:>13.0f}{kernel:>10.2f}")
+    for cycle in (True, False):
+        print(f"retained vs glibc default, cycle {'on' if cycle else 'off'}: "
+              f"{rows['glibc default', cycle][0] / rows['retained', cycle][0]:.2f}x faster")
+    t = t_plain_novertex
+    print(f"{'batched, no cycle, no vertex loss':<44}{'retained':>15}{t:>9.2f}{B / t:>10.1f}")
+    print(f"{'per shape (reference), no cycle, no vertex':<44}{'retained':>15}{t_ref:>9.2f}{B / t_ref:>10.1f}")
     print(f"batched vs per shape, both without cycle and vertex loss: {t_ref / t_plain_novertex:.1f}x faster")
-    print(f"peak memory (process RSS): {peak:.2f} GB")
-
 
 def _novertex_step(model, opt, items):
     out = model(collate(items, 0), noise=torch.randn(len(items), 2, model.config.latent))

@@ -5,7 +5,7 @@ import time
 
 import click
 
-from dsgnet import __version__
+from dsgnet import __version__, memory
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -15,6 +15,7 @@ def main():
 
     Run `dsgnet COMMAND --help` for what a command reads and writes.
     """
+    memory.retain_freed_memory()  # large CPU tensors reuse the heap instead of faulting in fresh pages
 
 
 @main.command()

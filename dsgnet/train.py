@@ -32,7 +32,7 @@ import torch
 
 from acapkit.errors import InputError
 from acapkit.fileio import write_atomic
-from dsgnet import checkpoint, tensorboard
+from dsgnet import checkpoint, memory, tensorboard
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
 
@@ -108,6 +108,8 @@ class Run:
         torch.use_deterministic_algorithms(True)  # sorted, not atomic, accumulation: repeatable runs
         self.log = log if self.rank == 0 else (lambda *_: None)
         self.device = torch.device(options.device)
+        if self.device.type == "cpu":
+            memory.retain_freed_memory()  # a step's large tensors reuse the heap: 1.3-1.5x (dsgnet/memory.py)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise InputError("--device", "cuda is not available on this machine")
         self.data = TreeDataset(shards, split=options.split)
