@@ -74,6 +74,11 @@ class Options:
                                from the part; the same fit from the box mapped onto the
                                outline is all a flat part gets where its outline is
                                star-shaped and not its box; () turns both off
+    sharp_edges : tuple        (angle, weight): in that restart (not for flat parts), points on
+                               the part's edges whose faces turn by more than ``angle``
+                               degrees pull their nearest template vertex where the template
+                               is more than two sample spacings away (the L's outer corner);
+                               () turns it off
     min_thickness : float      the registration box's smallest edge, as a fraction of its
                                largest: the template squashed thinner than about 3e-3 has
                                reflected ACAP features at its corners (det <= 0) before any
@@ -92,6 +97,7 @@ class Options:
     bent_start: float = 0.9
     fold_free_refit: bool = True
     fold_free_restart: tuple = (30, 2.0, 0.05)
+    sharp_edges: tuple = (45.0, 0.3)
     min_thickness: float = 4e-3
     seed: int = 0
     report_samples: int = 10000
@@ -199,6 +205,15 @@ class _Level:
         for k in range(width):
             has = np.diff(vf.indptr) > k
             self.vertex_faces[has, k] = vf.indices[vf.indptr[:-1][has] + k]
+        # the fold test's pieces (:func:`_folded_faces`, called every untangle and
+        # fold-free step): face corners and edge ends as contiguous index arrays, and the
+        # sum of a face's corner gradients as one sparse product
+        self.corners = [np.ascontiguousarray(faces[:, k]) for k in range(3)]
+        self.edge_ends = [np.ascontiguousarray(ref.edges[:, k]) for k in range(2)]
+        m = len(faces)
+        self.corner_sum = sp.csr_matrix((np.ones(3 * m), (np.repeat(np.arange(m), 3), faces.ravel())), shape=(m, n))
+        self.length_scale = acap.NORMAL_ROW_SCALE / ref.degree
+        self.moment_inv_entries = np.ascontiguousarray(ref.moment_inv.reshape(n, 9).T)  # (9, n)
 
     def arap_rhs(self, rotations_times_box):
         """``b_i = sum_j (R_i + R_j) B e_ij`` for ``(n, 3, 3)`` matrices ``R_i B``, ``(n, 3)``."""
@@ -265,7 +280,8 @@ def register(vertices, faces, options=Options(), source="part"):
     scale = float(np.linalg.norm(np.ptp(v, axis=0)))
     target_v = (v - centre) / scale
     samples, sample_faces = sample_surface(target_v, f, options.samples, options.seed, return_faces=True)
-    normals = outward_normals(target_v, f, (box.rotation, box.size / scale))[sample_faces]
+    face_normals = outward_normals(target_v, f, (box.rotation, box.size / scale))
+    normals = face_normals[sample_faces]
     samples, normals, flat = _two_sided_if_flat(samples, normals, target_v, f, box, scale, seed=options.seed)
     reverse = samples[:: max(1, len(samples) // options.reverse_samples)]
 
@@ -286,7 +302,12 @@ def register(vertices, faces, options=Options(), source="part"):
     def fold_free_fit(first):
         iterations, rigid0, rigid1 = options.fold_free_restart
         rigidity = (rigid0, rigid1)
-        y = _fit_level(fine, first(fine.vertices), B, target, reverse, iterations, rigidity, options, fold_free=True)
+        edges = None  # a sheet's edges are its outline, which its rim samples already cover
+        if options.sharp_edges and not flat:
+            edges = _sharp_edge_points(target_v, f, face_normals, options.sharp_edges[0], spacing)
+        y = _fit_level(
+            fine, first(fine.vertices), B, target, reverse, iterations, rigidity, options, fold_free=True, edges=edges
+        )
         z, steps = _untangle(y, fine, target.project)
         if _folded_faces(fine, z).sum() > _folded_faces(fine, y).sum():
             return y, 0  # the untangle made it worse (it can: 2 folded faces became 807 on a disc)
@@ -501,6 +522,26 @@ def _ray_hits_2d(origin, directions, a, b, chunk_entries=2**21):
     return near, far
 
 
+def _sharp_edge_points(vertices, faces, face_normals, angle, spacing):
+    """Points ``(k, 3)`` every ``spacing`` along the part's sharp edges: edges of exactly
+    two faces whose outward normals turn by more than ``angle`` degrees (convex or
+    concave); none where the mesh has no such edge."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    owner = np.tile(np.arange(len(faces)), 3)
+    _, group, count = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    group = group.ravel()
+    order = np.argsort(group, kind="stable")
+    order = order[count[group[order]] == 2]  # each manifold edge's two half-edges, adjacent
+    first, second = order[0::2], order[1::2]
+    cos = np.einsum("ij,ij->i", face_normals[owner[first]], face_normals[owner[second]])
+    sharp = first[cos < np.cos(np.radians(angle))]
+    a, b = vertices[e[sharp, 0]], vertices[e[sharp, 1]]
+    k = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / spacing)).astype(np.int64)
+    edge = np.repeat(np.arange(len(k)), k)
+    t = (np.arange(len(edge)) - np.repeat(np.cumsum(k) - k, k) + 0.5) / k[edge]
+    return a[edge] + t[:, None] * (b[edge] - a[edge])
+
+
 class _Target:
     """The part as the registration sees it: oriented surface samples and a KD-tree."""
 
@@ -519,9 +560,11 @@ class _Target:
         return points - np.einsum("ij,ij->i", points - s, nrm)[:, None] * nrm
 
 
-def _fit_level(level, x, B, target, reverse, iterations, rigidity, options, fold_free=False):
+def _fit_level(level, x, B, target, reverse, iterations, rigidity, options, fold_free=False, edges=None):
     """Gauss-Newton iterations of the non-rigid ICP on one template resolution
-    (``fold_free``: each step through :func:`_fold_free_step`)."""
+    (``fold_free``: each step through :func:`_fold_free_step`; ``edges``: points on the
+    part's sharp edges, which pull their nearest template vertex where the template's
+    surface is more than two sample spacings away, with ``options.sharp_edges[1]``)."""
     n = len(x)
     faces = level.faces
     rest = level.vertices @ B.T
@@ -531,6 +574,7 @@ def _fit_level(level, x, B, target, reverse, iterations, rigidity, options, fold
     moment_inv = _rest_moment_inverse(level, B, normal_weight * rest_normals[:, :, None] * rest_normals[:, None, :])
     w_reverse = options.reverse_weight * n / len(reverse)
     rigid0, rigid1 = rigidity
+    folded = None  # the fold-free steps' folded faces at x, carried from step to step
     for k in range(iterations):
         progress = k / max(iterations - 1, 1)
         lam = rigid0 * (rigid1 / rigid0) ** progress
@@ -551,6 +595,19 @@ def _fit_level(level, x, B, target, reverse, iterations, rigidity, options, fold
             if len(far):
                 data = data + rev_w * (W.T @ W)
                 rhs += rev_w * (W.T @ reverse[far])
+        if edges is not None and len(edges):
+            # sharp edges the template cuts across (the L's outer corner: one template edge
+            # chamfers it) pull their nearest vertex into the edge; point-to-plane has no
+            # force along the part's faces, so nothing else moves a vertex there
+            _, far = _closest_on_template(level, x, edges, 2.0 * target.spacing)
+            if len(far):
+                _, hit = cKDTree(x).query(edges[far])
+                count = np.bincount(hit, minlength=n).astype(np.float64)
+                pulled = count > 0
+                mean = np.stack([np.bincount(hit, edges[far, i], n) for i in range(3)], axis=1)[pulled]
+                w_edge = options.sharp_edges[1]
+                data = data + sp.diags(np.where(pulled, w_edge, 0.0))
+                rhs[pulled] += w_edge * mean / count[pulled, None]
         # local maps from the one-ring covariances between the current shape and the
         # placed template, with the vertex normals as one more pair so flat one-rings
         # have full rank (the identity for x = rest)
@@ -563,11 +620,14 @@ def _fit_level(level, x, B, target, reverse, iterations, rigidity, options, fold
         rhs += lam * level.arap_rhs(M @ B)
         A = ((2.0 * lam) * level.laplacian + data).tocsr()
         step = _block_cg(A, rhs, x)
-        x = _fold_free_step(level, x, step) if fold_free else step
+        if fold_free:
+            x, folded = _fold_free_step(level, x, step, folded, return_folded=True)
+        else:
+            x = step
     return x
 
 
-def _fold_free_step(level, x, proposal, rings=2, max_tries=6):
+def _fold_free_step(level, x, proposal, folded=None, rings=2, max_tries=6, return_folded=False):
     """Move ``x`` to ``proposal`` except where that would fold a face that ``x`` does not.
 
     Vertices of the faces the step would fold (inverted, or with a corner whose
@@ -578,32 +638,64 @@ def _fold_free_step(level, x, proposal, rings=2, max_tries=6):
     the held vertices' steps instead of holding them was less accurate on the CAD slabs:
     Chamfer 1.1e-4 against 8e-5 of the diagonal.)
 
+    Parameters
+    ----------
+    folded : (m,) bool, optional   :func:`_folded_faces` at ``x`` if known (the previous
+                                   step's ``return_folded``), saving one test per step
+
     Returns
     -------
     (n, 3) float   the accepted positions
+    (m,) bool      their folded faces, with ``return_folded``
     """
-    before = _folded_faces(level, x)
+    before = _folded_faces(level, x) if folded is None else folded
     held = np.zeros(len(x), dtype=bool)
     for _ in range(max_tries):
         y = np.where(held[:, None], x, proposal)
-        new = _folded_faces(level, y) & ~before
+        at_y = _folded_faces(level, y)
+        new = at_y & ~before
         if not new.any():
-            return y
+            return (y, at_y) if return_folded else y
         held[level.faces[new].ravel()] = True
         for _ in range(rings):
             held |= (level.neighbors @ held.astype(np.float64)) > 0
-    return x
+    return (x, before) if return_folded else x
 
 
 def _folded_faces(level, x):
     """``(m,) bool``: faces of a level inverted (:func:`count_inverted`'s test) or with a
-    corner whose one-ring deformation gradient has ``det <= 0`` (a reflected ACAP feature)."""
-    T = level.acap.deformation_gradients(x)
-    cof = acap.cofactors(T[level.faces].mean(axis=1))
-    predicted = np.einsum("fij,fj->fi", cof, level.face_normals)
-    folded = np.einsum("fi,fi->f", predicted, _face_normals(x, level.faces)) <= 0
-    det = np.linalg.det(T)
-    return folded | (det[level.faces] <= 0).any(axis=1)
+    corner whose one-ring deformation gradient has ``det <= 0`` (a reflected ACAP feature).
+
+    The same test as ``acap.ACAPReference.deformation_gradients`` followed by
+    :func:`_inverted_faces`, fused: the deformed face normals are computed once (for the
+    normal rows and the orientation test), the corners' gradients summed by one sparse
+    product (the sign test needs no mean) and the determinants and cofactors written out,
+    about 2x faster than the general functions; this test is most of an untangle step's
+    and a fold-free step's cost.
+    """
+    ref = level.acap
+    n = len(x)
+    c0, c1, c2 = level.corners
+    p0 = x[c0]
+    fn = topology.cross(x[c1] - p0, x[c2] - p0)  # deformed face normals, unnormalised
+    unit = fn / np.maximum(np.sqrt(np.einsum("ij,ij->i", fn, fn)), 1e-300)[:, None]
+    normals = ref.face_incidence @ unit  # unit face normals summed, as the ACAP reference
+    normals /= np.maximum(np.sqrt(np.einsum("ij,ij->i", normals, normals)), 1e-300)[:, None]
+    e = x[level.edge_ends[0]] - x[level.edge_ends[1]]
+    normals *= ((ref.edge_incidence @ np.sqrt(np.einsum("ij,ij->i", e, e))) * level.length_scale)[:, None]
+    cross = (ref.encode_operator @ x.reshape(-1)).reshape(n, 3, 3)
+    cross += normals[:, :, None] * ref.normal_rows[:, None, :]
+    C, M = cross.reshape(n, 9).T, level.moment_inv_entries
+    T = np.empty((9, n))  # the gradients' entries, row-major, written out (2x a stacked matmul)
+    for i in range(3):
+        for k in range(3):
+            T[3 * i + k] = C[3 * i] * M[k] + C[3 * i + 1] * M[3 + k] + C[3 * i + 2] * M[6 + k]
+    reflected = acap._det(T) <= 0
+    cof = acap._cofactors((level.corner_sum @ T.T).T)  # (9, m): cofactors of the corner sums
+    r = level.face_normals
+    predicted = [cof[3 * i] * r[:, 0] + cof[3 * i + 1] * r[:, 1] + cof[3 * i + 2] * r[:, 2] for i in range(3)]
+    folded = predicted[0] * fn[:, 0] + predicted[1] * fn[:, 1] + predicted[2] * fn[:, 2] <= 0
+    return folded | reflected[c0] | reflected[c1] | reflected[c2]
 
 
 def _rest_moment_inverse(level, B, normal_pairs):

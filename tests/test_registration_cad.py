@@ -23,13 +23,47 @@ def test_cad_parts_register_without_folds_and_round_trip(name):
     assert r["acap_roundtrip_mean"] < 5e-4 and r["acap_roundtrip_max"] < 5e-3
 
 
-def test_sharp_l_corner_registers_without_folds():
-    v, f = procedural.cad_l_corner()
+@pytest.mark.parametrize("name, chamfer", [("CAD L-corner", 3.5e-4), ("L-bracket", 4.5e-4)])
+def test_sharp_l_parts_register_without_folds_into_their_corners(name, chamfer):
+    v, f = {**procedural.CAD_PARTS, **procedural.PARTS}[name]()
     r = registration.register(v, f, FAST).report
     assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and not r["folded"], r
     # through the fold-free restart from the bent start (the coarse-to-fine fit folds here)
     assert r["start"] == "bent" and r["fold_free_restart"] is True
-    assert r["chamfer_mean"] < 1e-3 and r["hausdorff"] < 5e-2
+    # the sharp edges pull the template into the outer corner, which one template edge
+    # used to cut off: L-corner Chamfer 5.1e-4 and Hausdorff 3.6e-2 without them (L-bracket
+    # 4.7e-4, 3.1e-2); now 3.0e-4 and 2.2e-2 (3.9e-4, 2.2e-2)
+    assert r["chamfer_mean"] < chamfer and r["hausdorff"] < 2.7e-2, r
+
+
+def test_sharp_edge_points_lie_on_a_box_edges_only():
+    import trimesh
+
+    box = trimesh.creation.box([0.4, 0.2, 0.1])
+    for _ in range(2):  # the subdivided faces' inner edges are flat: not sharp
+        box = box.subdivide()
+    v, f = np.asarray(box.vertices), np.asarray(box.faces)
+    p = registration._sharp_edge_points(v, f, np.asarray(box.face_normals), 45.0, 0.0125)
+    on_faces = (np.abs(np.abs(p) - [0.2, 0.1, 0.05]) < 1e-12).sum(axis=1)
+    assert np.all(on_faces == 2)  # on two of the box's faces at once: on its 12 edges
+    assert len(p) == 4 * (32 + 16 + 8)  # every 0.0125 along 4 x (0.4 + 0.2 + 0.1)
+    assert len(np.unique(np.round(p, 9), axis=0)) == len(p)
+    assert len(registration._sharp_edge_points(v, f, np.asarray(box.face_normals), 100.0, 0.0125)) == 0
+
+
+def test_fused_fold_test_matches_the_general_one(rng):
+    from acapkit import acap
+
+    for segments in (15, 30):
+        level = registration._level(segments)
+        x = level.vertices * [1.0, 0.1, 0.5]
+        for noise in (0.0, 1e-3, 1e-2):
+            y = x + rng.normal(scale=noise, size=x.shape)
+            T = level.acap.deformation_gradients(y)
+            cof = acap.cofactors(T[level.faces].mean(axis=1))
+            inverted = np.einsum("fij,fj,fi->f", cof, level.face_normals, registration._face_normals(y, level.faces)) <= 0
+            expected = inverted | (np.linalg.det(T)[level.faces] <= 0).any(axis=1)
+            assert np.array_equal(registration._folded_faces(level, y), expected), (segments, noise)
 
 
 def test_cad_builders_make_closed_low_poly_meshes():
