@@ -61,7 +61,8 @@ def test_fused_fold_test_matches_the_general_one(rng):
             y = x + rng.normal(scale=noise, size=x.shape)
             T = level.acap.deformation_gradients(y)
             cof = acap.cofactors(T[level.faces].mean(axis=1))
-            inverted = np.einsum("fij,fj,fi->f", cof, level.face_normals, registration._face_normals(y, level.faces)) <= 0
+            normals = registration._face_normals(y, level.faces)
+            inverted = np.einsum("fij,fj,fi->f", cof, level.face_normals, normals) <= 0
             expected = inverted | (np.linalg.det(T)[level.faces] <= 0).any(axis=1)
             assert np.array_equal(registration._folded_faces(level, y), expected), (segments, noise)
 
