@@ -52,6 +52,7 @@ from dsgnet.modules import (
     kl_divergence,
     part_squared_error,
     point_chamfer,
+    world_size,
 )
 
 #: Loss weights: StructureNet's for the structure terms, the paper's 100 for geometry, the
@@ -97,6 +98,11 @@ class Config:
     # Weight of the slots' existence and label scores in the Hungarian matching (0: boxes
     # only, StructureNet's); see matching_cost
     match_scores: float = 1.0
+    # Weight of a label's slot history in the matching: -log of how often children of that
+    # label under that parent label took each slot so far (0: off). It makes a label keep
+    # its slots across structures, so a geometry code's slot k holds the same kind of part
+    # in every shape (docs/dsgnet.md, "Slot layout across structures")
+    slot_prior: float = 1.0
     weights: dict = field(default_factory=lambda: dict(LOSS_WEIGHTS))
 
     def to_json(self):
@@ -108,7 +114,8 @@ class Config:
     def from_json(cls, d):
         d = dict(d)
         d["part_channels"] = tuple(d["part_channels"])
-        d.setdefault("slot_labels", False)  # checkpoints written before the switch had none
+        d.setdefault("slot_labels", False)  # checkpoints written before the switches had none
+        d.setdefault("slot_prior", 0.0)
         return cls(**d)
 
 
@@ -138,6 +145,10 @@ class DSGNet(nn.Module):
         std = np.ones(9) if feature_std is None else np.asarray(feature_std)
         self.register_buffer("feature_mean", torch.as_tensor(mean, dtype=torch.float32))
         self.register_buffer("feature_std", torch.as_tensor(std, dtype=torch.float32))
+        if c.slot_prior:
+            # slot_counts[p, l, k]: matches of a child labelled l under a parent labelled p
+            # to slot k, plus one (trained state, as batch-norm statistics: in checkpoints)
+            self.register_buffer("slot_counts", torch.ones(n_labels, n_labels, K))
         pyramid = MeshPyramid()
         self.struct_leaf = nn.Linear(n_labels + K, c.feat)
         self.struct_encoder = ChildEncoder(c.feat, c.hidden, n_labels + K, c.iterations, len(EDGE_TYPES))
@@ -267,6 +278,8 @@ class DSGNet(nn.Module):
             pts = box_points(self.box_head(gd["children"], sd["children"]))  # (n, K, 26, 3)
             cost = matching_cost(self, sd, pts, gt_points[child], batch.label[child], batch.label[parent_rows], cpos)
             slot = match_children(cost, cpos)
+            if self.config.slot_prior and self.training:
+                self.count_slots(batch.label[parent_rows][cpos], batch.label[child], slot)
             level = _level_losses(self, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi)
             leaf_inputs.append(level.pop("leaf_inputs"))
             for name, (values, shapes) in level.items():
@@ -282,6 +295,17 @@ class DSGNet(nn.Module):
             v = self.acap(self.denormalize(X.index_select(1, sel).transpose(0, 1)), c[sel])
             add("vertex", (v - batch.vertices[sel]).pow(2).sum(-1).mean(-1), shapes[sel])
         return {name: terms[name] for name in RECON_TERMS}, trace
+
+    @torch.no_grad()
+    def count_slots(self, parent_labels, labels, slot):
+        """Add matched children ``(nc,)`` (their parents' labels, their labels, their slots)
+        to :attr:`slot_counts`, summed over the processes of a distributed run so every
+        process matches with the same history."""
+        added = torch.zeros_like(self.slot_counts).index_put_(
+            (parent_labels, labels, slot), torch.ones_like(slot, dtype=self.slot_counts.dtype), accumulate=True)
+        if world_size() > 1:
+            torch.distributed.all_reduce(added)
+        self.slot_counts += added
 
     def decode_geometry_slots(self, fg, sd, parent_labels):
         """Dec_RvG of parents' geometry features ``(n, feat)``, given what the structure
@@ -555,6 +579,9 @@ def matching_cost(model, sd, pts, gt_points, labels, parent_labels, cpos):
         logits = _masked_labels(sd["labels"].detach()[cpos], model.allowed[parent_labels][cpos][:, None])
         label_nll = F.cross_entropy(logits.transpose(1, 2), labels[:, None].expand_as(exists), reduction="none")
         cost = cost + w * (F.softplus(-exists) + label_nll)
+    if model.config.slot_prior:
+        counts = model.slot_counts[parent_labels[cpos], labels]  # (nc, K)
+        cost = cost - model.config.slot_prior * torch.log(counts / counts.sum(-1, keepdim=True))
     return cost
 
 

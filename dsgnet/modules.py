@@ -434,13 +434,14 @@ class LatentNorm(nn.Module):
         self.running_var.copy_((x64 - mean).pow(2).mean(0))
 
 
-def _world():
+def world_size():
+    """Processes of the distributed run, 1 without one."""
     dist = torch.distributed
     return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
 
 
 def _global_rows(x):
-    return len(x) * _world()
+    return len(x) * world_size()
 
 
 def _batch_moments(x):
@@ -450,7 +451,7 @@ def _batch_moments(x):
     rounding of the sums (and their order differs between one process and several).
     """
     x64 = x.double()
-    if _world() == 1:
+    if world_size() == 1:
         mean = x64.mean(0)
         return mean.to(x.dtype), (x64 - mean).pow(2).mean(0).to(x.dtype)
     import warnings

@@ -352,3 +352,29 @@ def test_a_slot_that_claims_a_child_keeps_it_when_boxes_tie(data, match_scores):
     slot = match_children(cost, torch.zeros(1, dtype=torch.long))
     assert int(slot[0]) == (1 if match_scores else 0)
     assert cost[0, 1] < cost[0, 2]  # the box still counts: far slots lose whatever they claim
+
+
+def test_a_label_keeps_the_slot_it_took_before_across_structures(data):
+    """config.slot_prior: matches are counted per (parent label, child label) while
+    training, and a tie goes to the slot that label took before, whatever the shape."""
+    model = make_model(data, feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(4, 2),
+                       match_scores=0.0, slot_prior=1.0, cycle=False)  # fmt: skip
+    K = model.config.max_children
+    parent = int(data[0].label[0])
+    child = int(torch.nonzero(model.allowed[parent])[0, 0])
+    model.count_slots(torch.tensor([parent] * 3), torch.tensor([child] * 3), torch.tensor([4, 4, 7]))
+    assert model.slot_counts[parent, child].tolist() == [1, 1, 1, 1, 3, 1, 1, 2, 1, 1]
+    pts = torch.zeros(1, K, 26, 3)  # every slot's box the same: only the history decides
+    sd = {"exists": torch.zeros(1, K), "labels": torch.zeros(1, K, model.n_labels)}
+    cost = matching_cost(model, sd, pts, torch.zeros(1, 26, 3), torch.tensor([child]), torch.tensor([parent]),
+                         torch.zeros(1, dtype=torch.long))  # fmt: skip
+    assert int(match_children(cost, torch.zeros(1, dtype=torch.long))[0]) == 4
+    # a training step counts every matched child once per decode; evaluation counts none
+    items = [data[i] for i in range(4)]
+    before = float(model.slot_counts.sum())
+    model.eval()
+    model(collate(items, 0))
+    assert float(model.slot_counts.sum()) == before
+    model.train()
+    model(collate(items, 0))
+    assert float(model.slot_counts.sum()) - before == sum(len(it.label) - 1 for it in items)

@@ -96,11 +96,12 @@ def _free_port():
 
 
 def _ddp_config():
-    # boxes alone in the matching, from the geometry codes alone: an untrained network's
-    # existence and label scores are near ties, which rounding (one process or two) breaks
-    # either way, in the matching and, through the slot labels, in the boxes (a 2.5e-4
-    # loss difference at step 2 with them); this test is about the averaged gradients
-    return small(cycle=False, match_scores=0.0, slot_labels=False)
+    # boxes alone in the matching (no scores, no slot history), from the geometry codes
+    # alone: an untrained network's existence and label scores are near ties, which
+    # rounding (one process or two) breaks either way, in the matching and, through the
+    # slot labels, in the boxes (a 2.5e-4 loss difference at step 2 with them); this test
+    # is about the averaged gradients
+    return small(cycle=False, match_scores=0.0, slot_labels=False, slot_prior=0.0)
 
 
 def _worker(rank, world, port, shards, out, result):
