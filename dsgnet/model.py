@@ -149,6 +149,7 @@ class DSGNet(nn.Module):
             # slot_counts[p, l, k]: matches of a child labelled l under a parent labelled p
             # to slot k, plus one (trained state, as batch-norm statistics: in checkpoints)
             self.register_buffer("slot_counts", torch.ones(n_labels, n_labels, K))
+        self._pending_slots = None  # this process's additions not yet shared (sync_slot_counts)
         pyramid = MeshPyramid()
         self.struct_leaf = nn.Linear(n_labels + K, c.feat)
         self.struct_encoder = ChildEncoder(c.feat, c.hidden, n_labels + K, c.iterations, len(EDGE_TYPES))
@@ -299,13 +300,25 @@ class DSGNet(nn.Module):
     @torch.no_grad()
     def count_slots(self, parent_labels, labels, slot):
         """Add matched children ``(nc,)`` (their parents' labels, their labels, their slots)
-        to :attr:`slot_counts`, summed over the processes of a distributed run so every
-        process matches with the same history."""
+        to :attr:`slot_counts`. In a distributed run the additions are also kept until
+        :meth:`sync_slot_counts`, which gives every process the whole batch's."""
         added = torch.zeros_like(self.slot_counts).index_put_(
             (parent_labels, labels, slot), torch.ones_like(slot, dtype=self.slot_counts.dtype), accumulate=True)
-        if world_size() > 1:
-            torch.distributed.all_reduce(added)
         self.slot_counts += added
+        if world_size() > 1:
+            self._pending_slots = added if self._pending_slots is None else self._pending_slots + added
+
+    @torch.no_grad()
+    def sync_slot_counts(self):
+        """Every process's slot counts since the last call, added on every process (a
+        collective: all processes call it once a step, whatever their batches' depths)."""
+        if not self.config.slot_prior:
+            return
+        mine = torch.zeros_like(self.slot_counts) if self._pending_slots is None else self._pending_slots
+        everyone = mine.clone()
+        torch.distributed.all_reduce(everyone)
+        self.slot_counts += everyone - mine
+        self._pending_slots = None
 
     def decode_geometry_slots(self, fg, sd, parent_labels):
         """Dec_RvG of parents' geometry features ``(n, feat)``, given what the structure

@@ -244,6 +244,7 @@ class Run:
         terms = {k: v.item() for k, v in out["terms"].items()}
         if self.world > 1:
             _average_gradients(self.model)
+            self.model.sync_slot_counts()
             terms = _average_scalars(terms)
         self.optimizer.step()
         lr = self.scheduler.get_last_lr()[0]

@@ -152,6 +152,39 @@ def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
     assert compared > 0.9 * total and off <= 1e-4 * compared, (off, compared)
 
 
+def _slot_count_worker(rank, world, port, shards, out, result):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
+    torch.set_num_threads(1)
+    try:
+        run = Run(shards, out, Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=0),
+                  small(cycle=False, slot_prior=1.0), log=lambda *_: None)  # fmt: skip
+        run.train()
+        result.put((rank, run.model.slot_counts.numpy().copy()))
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_two_gloo_processes_share_one_slot_history(synchair_shards, tmp_path):
+    """config.slot_prior: each process counts its half of the batch, and after every step
+    all hold the same counts, of every matched child of the global batch."""
+    ctx = mp.get_context("spawn")
+    result, port = ctx.Queue(), _free_port()
+    procs = [ctx.Process(target=_slot_count_worker, args=(r, 2, port, synchair_shards, str(tmp_path / "ddp"), result))
+             for r in range(2)]  # fmt: skip
+    for p in procs:
+        p.start()
+    counts = dict(result.get(timeout=300) for _ in procs)
+    for p in procs:
+        p.join(timeout=60)
+        assert p.exitcode == 0
+    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=0)
+    single = Run(synchair_shards, tmp_path / "one", options, small(cycle=False, slot_prior=1.0), log=lambda *_: None)
+    single.train()
+    np.testing.assert_array_equal(counts[0], counts[1])
+    assert counts[0].sum() == single.model.slot_counts.sum() > single.model.slot_counts.numel()
+
+
 def test_cli_train_writes_the_run_and_refuses_to_overwrite(synchair_shards, tmp_path):
     out = str(tmp_path / "run")
     args = ["train", synchair_shards, "--out", out, "--steps", "2", "--batch-size", "2", "--eval-every", "2",
