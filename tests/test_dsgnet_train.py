@@ -104,34 +104,38 @@ def _ddp_config():
     return small(cycle=False, match_scores=0.0, slot_labels=False, slot_prior=0.0)
 
 
-def _worker(rank, world, port, shards, out, result):
+def _worker(rank, world, port, shards, out, result, config, steps=3):
+    """One process of a gloo run; puts (rank, parameters, slot counts or None) on ``result``."""
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
     torch.set_num_threads(1)
     try:
-        run = Run(shards, out, Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000),
-                  _ddp_config(), log=lambda *_: None)  # fmt: skip
+        options = Options(steps=steps, batch_size=4, eval_every=0, checkpoint_every=steps, vertex_parts=1000)
+        run = Run(shards, out, options, config, log=lambda *_: None)
         run.train()
-        if rank == 0:
-            result.put([p.detach().numpy() for p in run.model.parameters()])
+        counts = run.model.slot_counts.numpy().copy() if config.slot_prior else None
+        result.put((rank, [p.detach().numpy() for p in run.model.parameters()], counts))
     finally:
         torch.distributed.destroy_process_group()
 
 
-def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
-    """Each process takes half of every batch; averaged gradients give the single-process run."""
+def _run_gloo(shards, out, config, steps=3):
+    """A two-process run; ``{rank: (parameters, slot counts)}``."""
     ctx = mp.get_context("spawn")
-    result = ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=(r, 2, _free_port() if r == 0 else None, synchair_shards,
-                                               str(tmp_path / "ddp"), result)) for r in range(2)]  # fmt: skip
-    port = procs[0]._args[2]
-    procs[1]._args = (1, 2, port, synchair_shards, str(tmp_path / "ddp"), result)
+    result, port = ctx.Queue(), _free_port()
+    procs = [ctx.Process(target=_worker, args=(r, 2, port, shards, out, result, config, steps)) for r in range(2)]
     for p in procs:
         p.start()
-    params = result.get(timeout=300)
+    got = {rank: (params, counts) for rank, params, counts in (result.get(timeout=300) for _ in procs)}
     for p in procs:
         p.join(timeout=60)
         assert p.exitcode == 0
+    return got
+
+
+def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
+    """Each process takes half of every batch; averaged gradients give the single-process run."""
+    params = _run_gloo(synchair_shards, str(tmp_path / "ddp"), _ddp_config())[0][0]
     torch.set_num_threads(1)
     options = Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000)
     single = Run(synchair_shards, tmp_path / "one", options, _ddp_config(), log=lambda *_: None)
@@ -152,34 +156,13 @@ def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
     assert compared > 0.9 * total and off <= 1e-4 * compared, (off, compared)
 
 
-def _slot_count_worker(rank, world, port, shards, out, result):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
-    torch.set_num_threads(1)
-    try:
-        run = Run(shards, out, Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=0),
-                  small(cycle=False, slot_prior=1.0), log=lambda *_: None)  # fmt: skip
-        run.train()
-        result.put((rank, run.model.slot_counts.numpy().copy()))
-    finally:
-        torch.distributed.destroy_process_group()
-
-
 def test_two_gloo_processes_share_one_slot_history(synchair_shards, tmp_path):
     """config.slot_prior: each process counts its half of the batch, and after every step
     all hold the same counts, of every matched child of the global batch."""
-    ctx = mp.get_context("spawn")
-    result, port = ctx.Queue(), _free_port()
-    procs = [ctx.Process(target=_slot_count_worker, args=(r, 2, port, synchair_shards, str(tmp_path / "ddp"), result))
-             for r in range(2)]  # fmt: skip
-    for p in procs:
-        p.start()
-    counts = dict(result.get(timeout=300) for _ in procs)
-    for p in procs:
-        p.join(timeout=60)
-        assert p.exitcode == 0
-    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=0)
-    single = Run(synchair_shards, tmp_path / "one", options, small(cycle=False, slot_prior=1.0), log=lambda *_: None)
+    config = small(cycle=False, slot_prior=1.0)
+    counts = {rank: c for rank, (_, c) in _run_gloo(synchair_shards, str(tmp_path / "ddp"), config, steps=2).items()}
+    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=1000)
+    single = Run(synchair_shards, tmp_path / "one", options, config, log=lambda *_: None)
     single.train()
     np.testing.assert_array_equal(counts[0], counts[1])
     assert counts[0].sum() == single.model.slot_counts.sum() > single.model.slot_counts.numel()
