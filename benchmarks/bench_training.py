@@ -110,6 +110,7 @@ def main():
     print(f"{'per shape (reference), no cycle, no vertex':<44}{'retained':>15}{t_ref:>9.2f}{B / t_ref:>10.1f}")
     print(f"batched vs per shape, both without cycle and vertex loss: {t_ref / t_plain_novertex:.1f}x faster")
 
+
 def _novertex_step(model, opt, items):
     out = model(collate(items, 0), noise=torch.randn(len(items), 2, model.config.latent))
     opt.zero_grad()

@@ -42,4 +42,3 @@ def retain_freed_memory(threshold=1 << 30):
         return False
     threshold = min(int(threshold), 2**31 - 1)  # mallopt takes an int
     return bool(libc.mallopt(_M_MMAP_THRESHOLD, threshold)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
-

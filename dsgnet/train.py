@@ -109,7 +109,7 @@ class Run:
         self.log = log if self.rank == 0 else (lambda *_: None)
         self.device = torch.device(options.device)
         if self.device.type == "cpu":
-            memory.retain_freed_memory()  # a step's large tensors reuse the heap: 1.3-1.5x (dsgnet/memory.py)
+            memory.retain_freed_memory()  # a step's large tensors reuse the heap: 1.15-1.8x (dsgnet/memory.py)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise InputError("--device", "cuda is not available on this machine")
         self.data = TreeDataset(shards, split=options.split)
