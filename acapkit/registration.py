@@ -214,6 +214,7 @@ class _Level:
         self.corner_sum = sp.csr_matrix((np.ones(3 * m), (np.repeat(np.arange(m), 3), faces.ravel())), shape=(m, n))
         self.length_scale = acap.NORMAL_ROW_SCALE / ref.degree
         self.moment_inv_entries = np.ascontiguousarray(ref.moment_inv.reshape(n, 9).T)  # (9, n)
+        self.fold_pieces = _FoldPieces(self)
 
     def arap_rhs(self, rotations_times_box):
         """``b_i = sum_j (R_i + R_j) B e_ij`` for ``(n, 3, 3)`` matrices ``R_i B``, ``(n, 3)``."""
@@ -599,9 +600,10 @@ def _fit_level(level, x, B, target, reverse, iterations, rigidity, options, fold
             # sharp edges the template cuts across (the L's outer corner: one template edge
             # chamfers it) pull their nearest vertex into the edge; point-to-plane has no
             # force along the part's faces, so nothing else moves a vertex there
-            _, far = _closest_on_template(level, x, edges, 2.0 * target.spacing)
-            if len(far):
-                _, hit = cKDTree(x).query(edges[far])
+            gap, hit = cKDTree(x).query(edges)  # gated by the nearest vertex's distance
+            far = gap > 2.0 * target.spacing
+            hit = hit[far]
+            if len(hit):
                 count = np.bincount(hit, minlength=n).astype(np.float64)
                 pulled = count > 0
                 mean = np.stack([np.bincount(hit, edges[far, i], n) for i in range(3)], axis=1)[pulled]
@@ -650,19 +652,21 @@ def _fold_free_step(level, x, proposal, folded=None, rings=2, max_tries=6, retur
     """
     before = _folded_faces(level, x) if folded is None else folded
     held = np.zeros(len(x), dtype=bool)
+    y, at_y = proposal, _folded_faces(level, proposal)
     for _ in range(max_tries):
-        y = np.where(held[:, None], x, proposal)
-        at_y = _folded_faces(level, y)
         new = at_y & ~before
         if not new.any():
             return (y, at_y) if return_folded else y
+        was = held.copy()
         held[level.faces[new].ravel()] = True
         for _ in range(rings):
             held |= (level.neighbors @ held.astype(np.float64)) > 0
+        y = np.where(held[:, None], x, proposal)
+        at_y = _folded_faces(level, y, _faces_near(level, held & ~was), at_y)  # only where y changed
     return (x, before) if return_folded else x
 
 
-def _folded_faces(level, x):
+def _folded_faces(level, x, faces=None, out=None):
     """``(m,) bool``: faces of a level inverted (:func:`count_inverted`'s test) or with a
     corner whose one-ring deformation gradient has ``det <= 0`` (a reflected ACAP feature).
 
@@ -672,30 +676,110 @@ def _folded_faces(level, x):
     product (the sign test needs no mean) and the determinants and cofactors written out,
     about 2x faster than the general functions; this test is most of an untangle step's
     and a fold-free step's cost.
+
+    Parameters
+    ----------
+    faces : (k,) int, optional   test only these faces (sorted, unique) and write their
+                                 flags into ``out`` ``(m,) bool``, which is returned. A
+                                 face's flag depends on its corners and their one-rings
+                                 only, so after a few vertices moved (:func:`_faces_near`)
+                                 this gives the whole test's flags, bit for bit (the same
+                                 sums in the same order), at a fraction of its cost
     """
-    ref = level.acap
-    n = len(x)
-    c0, c1, c2 = level.corners
+    if faces is None:
+        return _fold_test(level, x, level.fold_pieces)
+    if len(faces):
+        out[faces] = _fold_test(level, x, _FoldPieces(level, faces))
+    return out
+
+
+class _FoldPieces:
+    """What :func:`_fold_test` needs of some faces: their corners, the rows of the sparse
+    maps at those corners, and the faces and edges those rows read (None: all)."""
+
+    def __init__(self, level, faces=None):
+        ref = level.acap
+        self.faces, self.corner_ends = faces, level.corners
+        self.corners = self.around_faces = self.around_edges = None
+        self.face_incidence, self.edge_incidence = ref.face_incidence, ref.edge_incidence
+        self.encode, self.corner_sum = ref.encode_operator, level.corner_sum
+        self.normal_rows, self.moment_inv = ref.normal_rows, level.moment_inv_entries
+        self.length_scale = level.length_scale
+        if faces is None:
+            return
+        self.corner_ends = [k[faces] for k in level.corners]
+        c = self.corners = _members(self.corner_ends, len(level.vertices))
+        self.face_incidence, self.edge_incidence = ref.face_incidence[c], ref.edge_incidence[c]
+        self.encode = ref.encode_operator[(9 * c[:, None] + np.arange(9)).ravel()]
+        self.corner_sum = level.corner_sum[faces]
+        self.normal_rows, self.moment_inv = ref.normal_rows[c], level.moment_inv_entries[:, c]
+        self.length_scale = level.length_scale[c]
+        self.around_faces = _members([self.face_incidence.indices], len(level.faces))
+        self.around_edges = _members([self.edge_incidence.indices], len(level.edge_ends[0]))
+
+
+def _members(indices, size):
+    """The sorted distinct values ``(k,)`` of some index arrays below ``size``."""
+    mask = np.zeros(size, dtype=bool)
+    for i in indices:
+        mask[i] = True
+    return np.flatnonzero(mask)
+
+
+def _scatter(values, index, size):
+    """``values`` at rows ``index`` of zeros of ``size`` rows (``values`` where index is None)."""
+    if index is None:
+        return values
+    out = np.zeros((size,) + values.shape[1:], dtype=values.dtype)
+    out[index] = values
+    return out
+
+
+def _unit_rows(rows):
+    """Rows ``(k, 3)`` over their lengths (zero rows stay zero)."""
+    return rows / np.maximum(np.sqrt(np.einsum("ij,ij->i", rows, rows)), 1e-300)[:, None]
+
+
+def _fold_test(level, x, pieces):
+    """:func:`_folded_faces` of ``pieces.faces`` (all where None), ``(k,) bool``."""
+    n, m = len(x), len(level.faces)
+    c0, c1, c2 = pieces.corner_ends
     p0 = x[c0]
     fn = topology.cross(x[c1] - p0, x[c2] - p0)  # deformed face normals, unnormalised
-    unit = fn / np.maximum(np.sqrt(np.einsum("ij,ij->i", fn, fn)), 1e-300)[:, None]
-    normals = ref.face_incidence @ unit  # unit face normals summed, as the ACAP reference
-    normals /= np.maximum(np.sqrt(np.einsum("ij,ij->i", normals, normals)), 1e-300)[:, None]
-    e = x[level.edge_ends[0]] - x[level.edge_ends[1]]
-    normals *= ((ref.edge_incidence @ np.sqrt(np.einsum("ij,ij->i", e, e))) * level.length_scale)[:, None]
-    cross = (ref.encode_operator @ x.reshape(-1)).reshape(n, 3, 3)
-    cross += normals[:, :, None] * ref.normal_rows[:, None, :]
-    C, M = cross.reshape(n, 9).T, level.moment_inv_entries
-    T = np.empty((9, n))  # the gradients' entries, row-major, written out (2x a stacked matmul)
+    if pieces.faces is None:
+        unit = _unit_rows(fn)
+    else:  # the unit normals of the faces around the corners (their normal rows)
+        f = level.faces[pieces.around_faces]
+        around = topology.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])
+        unit = _scatter(_unit_rows(around), pieces.around_faces, m)
+    normals = _unit_rows(pieces.face_incidence @ unit)  # unit face normals summed, as the ACAP reference
+    ends = level.edge_ends
+    if pieces.around_edges is not None:
+        ends = [k[pieces.around_edges] for k in ends]
+    e = x[ends[0]] - x[ends[1]]
+    lengths = _scatter(np.sqrt(np.einsum("ij,ij->i", e, e)), pieces.around_edges, len(level.edge_ends[0]))
+    normals *= ((pieces.edge_incidence @ lengths) * pieces.length_scale)[:, None]
+    k = len(normals)
+    cross = (pieces.encode @ x.reshape(-1)).reshape(k, 3, 3)
+    cross += normals[:, :, None] * pieces.normal_rows[:, None, :]
+    C, M = cross.reshape(k, 9).T, pieces.moment_inv
+    T = np.empty((9, k))  # the gradients' entries, row-major, written out (2x a stacked matmul)
     for i in range(3):
-        for k in range(3):
-            T[3 * i + k] = C[3 * i] * M[k] + C[3 * i + 1] * M[3 + k] + C[3 * i + 2] * M[6 + k]
-    reflected = acap._det(T) <= 0
-    cof = acap._cofactors((level.corner_sum @ T.T).T)  # (9, m): cofactors of the corner sums
-    r = level.face_normals
+        for j in range(3):
+            T[3 * i + j] = C[3 * i] * M[j] + C[3 * i + 1] * M[3 + j] + C[3 * i + 2] * M[6 + j]
+    reflected = _scatter(acap._det(T) <= 0, pieces.corners, n)
+    cof = acap._cofactors((pieces.corner_sum @ _scatter(T.T, pieces.corners, n)).T)  # cofactors of the corner sums
+    r = level.face_normals if pieces.faces is None else level.face_normals[pieces.faces]
     predicted = [cof[3 * i] * r[:, 0] + cof[3 * i + 1] * r[:, 1] + cof[3 * i + 2] * r[:, 2] for i in range(3)]
     folded = predicted[0] * fn[:, 0] + predicted[1] * fn[:, 1] + predicted[2] * fn[:, 2] <= 0
     return folded | reflected[c0] | reflected[c1] | reflected[c2]
+
+
+def _faces_near(level, moved):
+    """Sorted faces ``(k,)`` whose fold test (:func:`_folded_faces`) can change when the
+    vertices ``moved`` ``(n,) bool`` move: those with a corner in or next to them."""
+    near = moved | ((level.neighbors @ moved.astype(np.float64)) > 0)
+    return np.flatnonzero((level.corner_sum @ near.astype(np.float64)) > 0)
 
 
 def _rest_moment_inverse(level, B, normal_pairs):
@@ -879,8 +963,8 @@ def _untangle(x, level, project, max_steps=30, rings=3):
     Returns the relaxed vertices and the number of steps taken (0: nothing to do).
     """
     faces = level.faces
+    bad = _folded_faces(level, x)
     for step in range(max_steps):
-        bad = _folded_faces(level, x)
         if not bad.any():
             return x, step
         region = np.zeros(len(x), dtype=bool)
@@ -891,6 +975,9 @@ def _untangle(x, level, project, max_steps=30, rings=3):
         smooth = (level.neighbors[idx] @ x) / level.degree[idx, None]
         x = x.copy()
         x[idx] = project(smooth)
+        if step + 1 < max_steps:
+            near = _faces_near(level, region)
+            bad = _folded_faces(level, x) if 2 * len(near) > len(faces) else _folded_faces(level, x, near, bad)
     return x, max_steps
 
 

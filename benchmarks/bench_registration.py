@@ -1,13 +1,15 @@
 """Registration figures on procedural parts, beside trimesh's nricp_amberg, then on
 CAD-like low-poly parts and flat parts.
 
-Run: python benchmarks/bench_registration.py [--skip-baseline] [--only smooth|cad|flat]
+Run: python benchmarks/bench_registration.py [--skip-baseline] [--only smooth|cad|flat] [--compare REV]
 Both methods start from the template placed in the part's OBB and are scored by the
 same quality report (symmetric Chamfer mean distance and Hausdorff on 10k samples per
 side, over the bounding-box diagonal; inverted triangles). Single thread. For the CAD
 and flat parts: CPU seconds of this process (the figure to read on a shared machine),
 folds, min det, Chamfer, Hausdorff and the ACAP round trip (decode of the encoded
-registration against it, mean and max over the diagonal).
+registration against it, mean and max over the diagonal). ``--compare REV`` registers
+each CAD and flat part also with ``acapkit/registration.py`` as of git revision REV (loaded
+beside this one), the two alternately, so both rows come from the same run and load.
 """
 
 import os
@@ -16,7 +18,11 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
+import types  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
@@ -50,31 +56,56 @@ def flat_parts():
     }
 
 
-def cad_table(parts):
-    print(f"{'part':18s} {'faces':>5s} {'cpu s':>6s} {'start':>5s} {'inv':>4s} {'min det':>8s} {'chamfer':>9s} "
-          f"{'hausdorff':>9s} {'rt mean':>8s} {'rt max':>8s}")  # fmt: skip
+def registration_at(revision):
+    """``acapkit/registration.py`` as of a git revision, as a module beside the current one."""
+    root = Path(__file__).resolve().parents[1]
+    source = subprocess.run(["git", "show", f"{revision}:acapkit/registration.py"], cwd=root, check=True,
+                            capture_output=True, text=True).stdout  # fmt: skip
+    module = sys.modules.setdefault(f"registration_{revision}", types.ModuleType(f"registration_{revision}"))
+    exec(compile(source, f"{revision}:acapkit/registration.py", "exec"), module.__dict__)
+    return module
+
+
+def t_soup():
+    """A T of two overlapping boxes given as one soup (it crosses itself), as in the CLI test."""
+    bar, stem = trimesh.creation.box([0.3, 0.04, 0.05]), trimesh.creation.box([0.04, 0.25, 0.05])
+    stem.apply_translation([0.0, -0.145, 0.0])
+    t = trimesh.util.concatenate([bar, stem])
+    return np.asarray(t.vertices), np.asarray(t.faces)
+
+
+def cad_table(parts, versions):
+    """One row per part and version (``{label: registration module}``), versions alternating."""
+    print(f"{'part':18s} {'version':>8s} {'faces':>5s} {'cpu s':>6s} {'start':>6s} {'inv':>4s} {'min det':>8s} "
+          f"{'chamfer':>9s} {'hausdorff':>9s} {'rt mean':>8s} {'rt max':>8s}")  # fmt: skip
     for name, build in parts.items():
         v, f = build()
-        cpu = time.process_time()
-        r = registration.register(v, f).report
-        cpu = time.process_time() - cpu
-        print(f"{name:18s} {len(f):5d} {cpu:6.2f} {r['start']:>5s} {r['inverted_triangles']:4d} {r['min_det']:8.1e} "
-              f"{r['chamfer_mean']:9.2e} {r['hausdorff']:9.2e} {r['acap_roundtrip_mean']:8.1e} "
-              f"{r['acap_roundtrip_max']:8.1e}", flush=True)  # fmt: skip
+        for label, module in versions.items():
+            cpu = time.process_time()
+            r = module.register(v, f).report
+            cpu = time.process_time() - cpu
+            print(f"{name:18s} {label:>8s} {len(f):5d} {cpu:6.2f} {r['start']:>6s} {r['inverted_triangles']:4d} "
+                  f"{r['min_det']:8.1e} {r['chamfer_mean']:9.2e} {r['hausdorff']:9.2e} "
+                  f"{r['acap_roundtrip_mean']:8.1e} {r['acap_roundtrip_max']:8.1e}", flush=True)  # fmt: skip
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-baseline", action="store_true", help="only our registration")
     parser.add_argument("--only", choices=("smooth", "cad", "flat"), help="one part set")
+    parser.add_argument("--compare", metavar="REV", help="CAD and flat parts also with registration.py at REV")
     args = parser.parse_args()
-    registration.register(*procedural.cylinder())  # build the template caches once
+    versions = {"now": registration}
+    if args.compare:
+        versions = {args.compare[:8]: registration_at(args.compare), "now": registration}
+    for module in versions.values():
+        module.register(*procedural.cylinder())  # build the template caches once
     if args.only in (None, "cad"):
-        print("== CAD-like low-poly parts (acapkit.procedural.CAD_PARTS)")
-        cad_table(procedural.CAD_PARTS)
+        print("== CAD-like low-poly parts (acapkit.procedural.CAD_PARTS, the L-bracket, a T soup)")
+        cad_table({**procedural.CAD_PARTS, "L-bracket": procedural.l_bracket, "T soup": t_soup}, versions)
     if args.only in (None, "flat"):
         print("== flat parts (zero thickness)")
-        cad_table(flat_parts())
+        cad_table(flat_parts(), versions)
     if args.only not in (None, "smooth"):
         return
     print("== procedural parts")

@@ -67,6 +67,24 @@ def test_fused_fold_test_matches_the_general_one(rng):
             assert np.array_equal(registration._folded_faces(level, y), expected), (segments, noise)
 
 
+def test_fold_test_of_the_faces_near_moved_vertices_matches_the_whole_test(rng):
+    changed = 0
+    for segments in (15, 30):
+        level = registration._level(segments)
+        x = level.vertices * [1.0, 0.1, 0.5]
+        for noise in (1e-3, 1e-2, 3e-2):
+            y = x + rng.normal(scale=noise, size=x.shape)
+            moved = np.linalg.norm(level.vertices - level.vertices[rng.integers(len(x))], axis=1) < 0.05
+            z = y.copy()
+            z[moved] += rng.normal(scale=3 * noise, size=(moved.sum(), 3))
+            whole, before = registration._folded_faces(level, z), registration._folded_faces(level, y)
+            changed += not np.array_equal(whole, before)
+            near = registration._faces_near(level, moved)
+            assert len(near) < 0.2 * len(level.faces)
+            assert np.array_equal(registration._folded_faces(level, z, near, before), whole), (segments, noise)
+    assert changed >= 4  # the moves fold and unfold faces
+
+
 def test_cad_builders_make_closed_low_poly_meshes():
     import trimesh
 
