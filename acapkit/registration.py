@@ -64,9 +64,10 @@ class Options:
                                that start's distance to the part is below this fraction of
                                the straight box's (0: always the straight box); the bent start
                                already covers the part, so the reverse term is off from it
-    fold_free_refit : bool     where the result still folds after the untangle, fit the last
-                               level again from its start with steps that fold nothing new
-                               (:func:`_fold_free_step`) and keep whichever folds less
+    fold_free_refit : bool     where the result still folds after the untangle and the last
+                               level's start does not, fit that level again from its start
+                               with steps that fold nothing new (:func:`_fold_free_step`) and
+                               keep whichever folds less
     fold_free_restart : tuple  (iterations, rigidity_start, rigidity_end): where the result
                                still folds after the refit, fit the template once more
                                straight from the start placement with fold-free steps, and
@@ -326,7 +327,10 @@ def register(vertices, faces, options=Options(), source="part"):
     else:
         x, level_start = _fit_levels(place, B, target, reverse, options)
         x, untangle_steps = _untangle(x, fine, target.project)
-        if options.fold_free_refit and _folded_faces(fine, x).any():
+        # the refit never folds more than its start, the untangled coarse fit; where that is
+        # folded too (the L parts, the torus segment) it cannot be relied on to end fold-free
+        # and the restart below, from the fold-free start placement, is what helps
+        if options.fold_free_refit and _folded_faces(fine, x).any() and not _folded_faces(fine, level_start).any():
             _, iterations, rigid0, rigid1 = options.levels[-1]
             y = _fit_level(fine, level_start, B, target, reverse, iterations, (rigid0, rigid1), options, fold_free=True)
             y, steps = _untangle(y, fine, target.project)

@@ -28,8 +28,9 @@ def test_sharp_l_parts_register_without_folds_into_their_corners(name, chamfer):
     v, f = {**procedural.CAD_PARTS, **procedural.PARTS}[name]()
     r = registration.register(v, f, FAST).report
     assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and not r["folded"], r
-    # through the fold-free restart from the bent start (the coarse-to-fine fit folds here)
-    assert r["start"] == "bent" and r["fold_free_restart"] is True
+    # through the fold-free restart from the bent start (the coarse-to-fine fit folds here,
+    # and so does its untangled start on the template: no refit from there)
+    assert r["start"] == "bent" and r["fold_free_restart"] is True and r["fold_free_refit"] is None
     # the sharp edges pull the template into the outer corner, which one template edge
     # used to cut off: L-corner Chamfer 5.1e-4 and Hausdorff 3.6e-2 without them (L-bracket
     # 4.7e-4, 3.1e-2); now 3.0e-4 and 2.2e-2 (3.9e-4, 2.2e-2)
