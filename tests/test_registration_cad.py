@@ -112,6 +112,16 @@ def test_fold_free_step_never_folds_more_than_it_starts_with(rng):
     assert np.array_equal(y[far], proposal[far])  # where nothing folds, the step is taken
 
 
+def test_fold_free_step_shortens_a_step_that_folds_everywhere():
+    level = registration._level(15)
+    x = level.vertices * [1.0, 0.3, 0.6]
+    proposal = -0.6 * x  # a point reflection: a quarter of the faces fold, spread so that
+    assert registration._folded_faces(level, proposal).mean() > 0.2  # holding them holds all
+    y = registration._fold_free_step(level, x, proposal)
+    assert not registration._folded_faces(level, y).any()
+    assert np.allclose(y, 0.2 * x)  # the step halved: x + (proposal - x) / 2
+
+
 def test_flat_square_box_is_the_minimum_rectangle_at_any_orientation(rng):
     flat = T.vertices.copy()
     flat[:, 2] = 0.0  # the template squashed to a 0.5 x 0.5 square
