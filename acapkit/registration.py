@@ -296,7 +296,7 @@ def register(vertices, faces, options=Options(), source="part"):
     distance = _SampleDistance(samples)
     ratio = 0.0 if flat else options.bent_start
     place, start_name = _start(samples, box.rotation, box.size / scale, B, distance, ratio)
-    if start_name == "bent":
+    if start_name in ("bent", "profile"):
         options = replace(options, reverse_weight=0.0)
     radial = _radial_placement(target_v, f, box.rotation, box.size / scale, B) if flat else None
     fine = _level(options.levels[-1][0])  # the template's own level: the result is on its vertices
@@ -1061,18 +1061,33 @@ class _SampleDistance:
     def __call__(self, x):
         return 0.5 * (self.tree.query(x)[0].mean() + cKDTree(x).query(self.probe)[0].mean())
 
+    def uncovered(self, x, percentile=99.0):
+        """How far the samples farthest from the placed vertices ``x`` are: a percentile of
+        the samples' distances to their nearest vertex."""
+        return float(np.percentile(cKDTree(x).query(self.probe)[0], percentile))
+
+
+#: A bent start must leave no sample much farther from it than the box does: its 99th
+#: percentile sample-to-vertex distance at most this times the box's (measured: 0.7-1.0 on
+#: the bent parts, 4.4 on a T, whose centre curve runs through two of its three arms).
+COVERAGE = 1.5
+
 
 def _start(samples, rotation, size, B, distance, ratio):
-    """The first level's placement: the template in the box, or bent along the part.
+    """The first level's placement: the template in the box, bent along the part, or
+    following the part's profile.
 
     The bent placement (:func:`_bent_placement`) is taken when its ``distance`` to the
-    part (a :class:`_SampleDistance`) is below ``ratio`` times the straight box's, so
-    straight parts keep the box start.
+    part (a :class:`_SampleDistance`) is below ``ratio`` times the straight box's and it
+    covers the part about as well as the box (:data:`COVERAGE`), so straight parts keep
+    the box start. Where it is closer but leaves part of the part uncovered (a branching
+    part: a T), the box following the part's cross-sections along one of its axes
+    (:func:`_profile_placement`) is tried under the same tests, and must not fold.
 
     Returns
     -------
     place : callable   template-level vertices ``(n, 3)`` -> placed ``(n, 3)``
-    name : str         "box" or "bent"
+    name : str         "box", "bent" or "profile"
     """
 
     def placed(p):
@@ -1084,9 +1099,60 @@ def _start(samples, rotation, size, B, distance, ratio):
     if bent is None:
         return placed, "box"
     t = get_template().vertices
-    if distance(bent(t)) < ratio * distance(placed(t)):
+    box_distance, box_uncovered = distance(placed(t)), distance.uncovered(placed(t))
+    if not distance(bent(t)) < ratio * box_distance:
+        return placed, "box"
+    if distance.uncovered(bent(t)) <= COVERAGE * box_uncovered:
         return bent, "bent"
-    return placed, "box"
+    best, name = placed, "box"
+    limit = ratio * box_distance
+    for axis in range(3):
+        profile = _profile_placement(samples, rotation, size, axis)
+        x = profile(t)
+        d = distance(x)
+        if d < limit and distance.uncovered(x) <= COVERAGE * box_uncovered and not _folded_faces(_level(30), x).any():
+            best, name, limit = profile, "profile", d
+    return best, name
+
+
+def _profile_placement(samples, rotation, size, axis, sections=16, passes=2):
+    """The box following the part's cross-sections along one of its axes, as a placement
+    function: the samples are cut into ``sections`` equal slabs across ``axis``, each
+    slab's extent along the box's other two axes taken and smoothed over neighbouring slabs
+    (``passes`` of a 1/4, 1/2, 1/4 filter: a width that changes within one slab shears the
+    template's box edges there into folds), and the template's cross-section at each
+    height stretched onto the extent there (interpolated linearly between slab centres).
+    Along ``axis`` nothing changes, and across it each cross-section is an axis-aligned
+    scaling, so the map keeps every face's orientation where it is smooth.
+
+    Parameters
+    ----------
+    samples : (s, 3) float   the part's surface samples, in the box-centred frame
+    rotation, size           the box's axes (columns) and edge lengths in that frame
+    axis : int               which box axis to follow the part along
+    """
+    local = samples @ rotation
+    half = 0.5 * size[axis]
+    others = [i for i in range(3) if i != axis]
+    slab = np.clip(((local[:, axis] + half) / (2.0 * half) * sections).astype(np.int64), 0, sections - 1)
+    used = np.unique(slab)
+    lo = np.array([local[slab == k][:, others].min(axis=0) for k in used])
+    hi = np.array([local[slab == k][:, others].max(axis=0) for k in used])
+    for _ in range(passes):
+        lo[1:-1] = 0.25 * lo[:-2] + 0.5 * lo[1:-1] + 0.25 * lo[2:]
+        hi[1:-1] = 0.25 * hi[:-2] + 0.5 * hi[1:-1] + 0.25 * hi[2:]
+    centres = np.concatenate([[-half], -half + (used + 0.5) * (2.0 * half / sections), [half]])
+    lo, hi = np.vstack([lo[:1], lo, lo[-1:]]), np.vstack([hi[:1], hi, hi[-1:]])
+
+    def place(p):
+        q = np.empty_like(p)
+        q[:, axis] = (p[:, axis] + 0.25) / 0.5 * 2.0 * half - half
+        for n, o in enumerate(others):
+            a, b = np.interp(q[:, axis], centres, lo[:, n]), np.interp(q[:, axis], centres, hi[:, n])
+            q[:, o] = a + (p[:, o] + 0.25) / 0.5 * (b - a)
+        return q @ rotation.T
+
+    return place
 
 
 def _bent_placement(samples, rotation, size, points=1500, sections=16, k=8):

@@ -1,7 +1,7 @@
 """Registration figures on procedural parts, beside trimesh's nricp_amberg, then on
 CAD-like low-poly parts and flat parts.
 
-Run: python benchmarks/bench_registration.py [--skip-baseline] [--only smooth|cad|flat] [--compare REV]
+Run: python benchmarks/bench_registration.py [--skip-baseline] [--only smooth|cad|flat|crease] [--compare REV]
 Both methods start from the template placed in the part's OBB and are scored by the
 same quality report (symmetric Chamfer mean distance and Hausdorff on 10k samples per
 side, over the bounding-box diagonal; inverted triangles). Single thread. For the CAD
@@ -10,6 +10,8 @@ folds, min det, Chamfer, Hausdorff and the ACAP round trip (decode of the encode
 registration against it, mean and max over the diagonal). ``--compare REV`` registers
 each CAD and flat part also with ``acapkit/registration.py`` as of git revision REV (loaded
 beside this one), the two alternately, so both rows come from the same run and load.
+``--only crease``: the ACAP round trip of one template face folded 90 degrees along a line
+(no registration): what a sharp crease costs the representation at the template's spacing.
 """
 
 import os
@@ -67,7 +69,7 @@ def registration_at(revision):
 
 
 def t_soup():
-    """A T of two overlapping boxes given as one soup (it crosses itself), as in the CLI test."""
+    """A T of two boxes given as one soup (the stem's top face lies on the bar's bottom face)."""
     bar, stem = trimesh.creation.box([0.3, 0.04, 0.05]), trimesh.creation.box([0.04, 0.25, 0.05])
     stem.apply_translation([0.0, -0.145, 0.0])
     t = trimesh.util.concatenate([bar, stem])
@@ -76,7 +78,7 @@ def t_soup():
 
 def cad_table(parts, versions):
     """One row per part and version (``{label: registration module}``), versions alternating."""
-    print(f"{'part':18s} {'version':>8s} {'faces':>5s} {'cpu s':>6s} {'start':>6s} {'inv':>4s} {'min det':>8s} "
+    print(f"{'part':18s} {'version':>8s} {'faces':>5s} {'cpu s':>6s} {'start':>7s} {'inv':>4s} {'min det':>8s} "
           f"{'chamfer':>9s} {'hausdorff':>9s} {'rt mean':>8s} {'rt max':>8s}")  # fmt: skip
     for name, build in parts.items():
         v, f = build()
@@ -84,17 +86,69 @@ def cad_table(parts, versions):
             cpu = time.process_time()
             r = module.register(v, f).report
             cpu = time.process_time() - cpu
-            print(f"{name:18s} {label:>8s} {len(f):5d} {cpu:6.2f} {r['start']:>6s} {r['inverted_triangles']:4d} "
+            print(f"{name:18s} {label:>8s} {len(f):5d} {cpu:6.2f} {r['start']:>7s} {r['inverted_triangles']:4d} "
                   f"{r['min_det']:8.1e} {r['chamfer_mean']:9.2e} {r['hausdorff']:9.2e} "
                   f"{r['acap_roundtrip_mean']:8.1e} {r['acap_roundtrip_max']:8.1e}", flush=True)  # fmt: skip
+
+
+def crease_table():
+    """The ACAP round trip of the template's x = -0.25 face alone (a 31 x 31 grid sheet,
+    spacing h = 1/60) folded 90 degrees about a line across it: sharp on a vertex row,
+    halfway between two rows (one edge cuts the corner off), rounded with radius r, or
+    sharp on a row with the rows graded towards it (spacing ``h (1 - (1 - g) exp(-(k /
+    2.5)^2))`` k rows away, scaled to keep the sheet's length)."""
+    from acapkit import acap
+
+    t = get_template()
+    on = np.abs(t.vertices[:, 0] + 0.25) < 1e-9
+    index = np.full(len(on), -1)
+    index[on] = np.arange(on.sum())
+    faces = index[t.faces[on[t.faces].all(axis=1)]]
+    y, z = t.vertices[on, 1], t.vertices[on, 2]
+    sheet = acap.ACAPReference(np.column_stack([y, z, 0.0 * y]), faces)
+    h = 0.5 / 30
+    rows = np.round(y / h).astype(int) + 15
+
+    def folded(s, radius=0.0):
+        """The sheet with its points at arc length ``s`` from the fold's middle."""
+        arc = 0.5 * np.pi * radius
+        a, b = s < -arc / 2, s > arc / 2
+        p = np.column_stack([-s - arc / 2 + radius, 0.0 * s, z])  # on the first leg
+        p[b, 0], p[b, 1] = 0.0, s[b] - arc / 2 + radius
+        m = ~a & ~b
+        angle = (s[m] + arc / 2) / max(radius, 1e-300)  # 0 to pi/2 on the round
+        p[m, 0], p[m, 1] = radius - radius * np.sin(angle), radius - radius * np.cos(angle)
+        return p
+
+    def graded(g):
+        k = np.arange(30) - 14.5  # edge midpoints, rows from the crease
+        d = 1.0 - (1.0 - g) * np.exp(-((k / 2.5) ** 2))
+        d *= 30.0 / d.sum()
+        at = np.concatenate([[0.0], np.cumsum(d)]) * h
+        return at[rows] - at[15], d[14]
+
+    cases = [("sharp, on a row", folded(y), 1.0), ("sharp, between rows", folded(y - h / 2), 1.0)]
+    cases += [(f"rounded, r = {r:g} h", folded(y, r * h), 1.0) for r in (1, 2, 3)]
+    for g in (0.5, 0.3, 0.2):
+        s, crease = graded(g)
+        cases.append((f"sharp, rows graded g={g}", folded(s), crease))
+    print(f"{'fold':28s} {'crease spacing':>14s} {'rt mean':>8s} {'rt max':>8s}")
+    for name, p, crease in cases:
+        decoded = acap.decode(acap.encode(sheet.vertices, faces, p), reference=sheet, center=p.mean(axis=0))
+        e = np.linalg.norm(decoded - p, axis=1) / np.linalg.norm(np.ptp(p, axis=0))
+        print(f"{name:28s} {crease:12.2f} h {e.mean():8.1e} {e.max():8.1e}")
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-baseline", action="store_true", help="only our registration")
-    parser.add_argument("--only", choices=("smooth", "cad", "flat"), help="one part set")
+    parser.add_argument("--only", choices=("smooth", "cad", "flat", "crease"), help="one part set")
     parser.add_argument("--compare", metavar="REV", help="CAD and flat parts also with registration.py at REV")
     args = parser.parse_args()
+    if args.only == "crease":
+        print("== a 90-degree crease on one template face (ACAP round trip only, over the sheet's diagonal)")
+        crease_table()
+        return
     versions = {"now": registration}
     if args.compare:
         versions = {args.compare[:8]: registration_at(args.compare), "now": registration}

@@ -187,15 +187,57 @@ def test_round_trip_is_exact_for_a_similarity_and_large_for_a_fold():
     assert registration.acap_round_trip(folded).max() > 1e-2
 
 
-def test_cli_register_warns_about_a_fold_and_reports_the_round_trip(tmp_path):
+def _t_soup():
+    """A T of two boxes given as one soup (they touch inside it: the stem's top face lies
+    on the bar's bottom face)."""
     import trimesh
 
-    # a T of two overlapping bars (a soup that crosses itself): it still folds
     bar, stem = trimesh.creation.box([0.3, 0.04, 0.05]), trimesh.creation.box([0.04, 0.25, 0.05])
     stem.apply_translation([0.0, -0.145, 0.0])
     t = trimesh.util.concatenate([bar, stem])
-    v, f = np.asarray(t.vertices), np.asarray(t.faces)
-    part, out, report = tmp_path / "l.obj", tmp_path / "reg.obj", tmp_path / "r.json"
+    return np.asarray(t.vertices), np.asarray(t.faces)
+
+
+def test_t_soup_registers_without_folds_from_its_profile():
+    v, f = _t_soup()
+    r = registration.register(v, f, FAST).report
+    # the centre curve runs through two of the three arms: that bent start left the third
+    # uncovered (Chamfer 2.2e-2, Hausdorff 0.33, min det -0.10); the box following the
+    # part's cross-sections covers all three
+    assert r["start"] == "profile" and r["fold_free_restart"] is True
+    assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and not r["folded"], r
+    assert r["chamfer_mean"] < 5e-3 and r["hausdorff"] < 0.1, r
+
+
+def test_profile_placement_follows_the_cross_sections_without_folds():
+    v, f = _t_soup()
+    from acapkit.sample import sample_surface
+
+    samples = sample_surface(v - [0.0, -0.125, 0.0], f, 20000, 0)  # centred on its box
+    place = registration._profile_placement(samples, np.eye(3), np.array([0.3, 0.29, 0.05]), 1)
+    level = registration._level(30)
+    x = place(level.vertices)
+    assert not registration._folded_faces(level, x).any()
+    assert np.allclose(x[:, 1], level.vertices[:, 1] / 0.5 * 0.29)  # nothing moves along the axis
+    stem = x[:, 1] < -0.06  # well below the bar: as narrow as the stem, as deep as the part
+    assert np.abs(x[stem, 0]).max() < 0.025 and np.isclose(np.abs(x[stem, 2]).max(), 0.025, atol=1e-3)
+    assert np.isclose(np.abs(x[:, 0]).max(), 0.15, atol=1e-3)  # the bar's ends
+
+
+def _annulus(sections=16, inner=0.125, outer=0.25):
+    a = np.linspace(0.0, 2.0 * np.pi, sections, endpoint=False)
+    ring = np.column_stack([np.cos(a), np.sin(a), np.zeros(sections)])
+    faces = []
+    for i in range(sections):
+        j = (i + 1) % sections
+        faces += [[i, j, sections + j], [i, sections + j, sections + i]]
+    return np.vstack([outer * ring, inner * ring]), np.array(faces)
+
+
+def test_cli_register_warns_about_a_fold_and_reports_the_round_trip(tmp_path):
+    # a flat ring: not star-shaped from its centre, so it registers from its box and folds
+    v, f = _annulus()
+    part, out, report = tmp_path / "ring.obj", tmp_path / "reg.obj", tmp_path / "r.json"
     meshio.save_obj(part, v, f)
     result = CliRunner().invoke(main, ["register", str(part), "-o", str(out), "--report", str(report)])
     assert result.exit_code == 0, result.output
