@@ -2,7 +2,9 @@
 
 The template is placed into the part's oriented box, or, where the part is bent (a
 curved slat, a torus segment, an L), into that box bent along the part's centre curve,
-and deformed onto the part's surface by a Gauss-Newton non-rigid ICP (in the spirit of
+or, where that curve leaves an arm of a branching part uncovered (a T), into the box
+following the part's cross-sections along one of its axes, and deformed onto the
+part's surface by a Gauss-Newton non-rigid ICP (in the spirit of
 Zollhofer et al.):
 
 - data terms: every template vertex is pulled to the tangent plane of its nearest target
@@ -62,8 +64,11 @@ class Options:
                                (its rotation, ARAP): what the regulariser keeps
     bent_start : float         start from the box bent along the part's centre curve when
                                that start's distance to the part is below this fraction of
-                               the straight box's (0: always the straight box); the bent start
-                               already covers the part, so the reverse term is off from it
+                               the straight box's and it covers the part (:data:`COVERAGE`);
+                               where it is closer but does not (a T), the box following the
+                               part's cross-sections is tried (:func:`_start`); 0: always the
+                               straight box. Both already cover the part, so the reverse term
+                               is off from them
     fold_free_refit : bool     where the result still folds after the untangle and the last
                                level's start does not, fit that level again from its start
                                with steps that fold nothing new (:func:`_fold_free_step`) and
