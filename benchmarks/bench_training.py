@@ -6,13 +6,12 @@ Measures optimiser steps (forward, backward, Adam) on the train split at the def
 network size: shapes/s of the batched path with and without the cycle, of the per-shape
 recursion (the authors' way; no cycle, which it does not implement), their ratio, and
 the process's peak memory, and the floating-point work of a step (torch's flop counter:
-matrix products, forward and backward) with the rate it ran at. The batched rows run
-three times, each change on top of the one before: glibc's default allocation (large
-blocks unmapped when freed, so each step faults in fresh pages) with the sparse products
-on one thread; ``dsgnet.memory.retain_freed_memory`` as training uses it; the sparse
-products split over torch's threads (:func:`dsgnet.acap_torch.csr_product`, the
-default). Without --shards it first builds shards of 48 SynChair
-shapes (every 9th structure, 8 geometries) in a temporary folder (a few minutes).
+matrix products, forward and backward) with the rate it ran at, against the rate of the
+network's largest layer alone. The batched rows run twice: first with glibc's default
+allocation (large blocks unmapped when freed, so each step faults in fresh pages), then
+with ``dsgnet.memory.retain_freed_memory`` as training uses it. Without --shards it
+first builds shards of 48 SynChair shapes (every 9th structure, 8 geometries) in a
+temporary folder (a few minutes).
 """
 
 import argparse
@@ -20,13 +19,12 @@ import os
 import resource
 import tempfile
 import time
-from unittest import mock
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from acapkit import synchair
-from dsgnet import acap_torch, memory, reference
+from dsgnet import memory, reference
 from dsgnet.data import TreeDataset, collate
 from dsgnet.model import Config, DSGNet
 from dsgnet.train import batch_indices, pair_items
@@ -90,18 +88,14 @@ def main():
 
     print(f"{len(data)} training shapes, {parts:.1f} parts per shape, batch {B}, {n_params / 1e6:.1f}M parameters, "
           f"{torch.get_num_threads()} threads")  # fmt: skip
-    settings = [("glibc heap, 1-thread sparse", False, False),
-                ("kept heap, 1-thread sparse", True, False),
-                ("kept heap, threaded sparse", True, True)]  # fmt: skip
+    settings = ["glibc default", "retained"]
     rows = {}
-    for name, keep_heap, threaded in settings:
-        if keep_heap:
+    for name in settings:
+        if name == "retained":
             memory.retain_freed_memory()  # cannot be undone: the glibc rows come first
-        # without scipy's in-place kernel csr_product falls back to one `A @ x`, as before
-        with mock.patch.object(acap_torch, "_csr_matvecs", acap_torch._csr_matvecs if threaded else None):
-            for cycle in (False, True):
-                model.config.cycle = cycle
-                rows[name, cycle] = time_steps(batched(cycle), args.steps)
+        for cycle in (False, True):
+            model.config.cycle = cycle
+            rows[name, cycle] = time_steps(batched(cycle), args.steps)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
         print(f"peak memory (process RSS) after the rows '{name}': {peak:.2f} GB")
     flops = {}
@@ -110,25 +104,46 @@ def main():
         with FlopCounterMode(display=False) as counter:
             batched(cycle)(1)
         flops[cycle] = counter.get_total_flops() / 1e9
+    gemm = gemm_rate(int(parts * B), model.part_decoder.flat)
     # the reference path gets no vertex loss here (an empty mask) and no cycle: a lower bound on its cost
     model.config.cycle = False
     t_ref = time_steps(per_shape, args.reference_steps)[0]
     t_plain_novertex = time_steps(lambda s: _novertex_step(model, opt, items_of(s)), args.steps)[0]
-    print(f"{'path':<34}{'setting':>30}{'s/step':>8}{'shapes/s':>10}{'faults/step':>13}{'kernel s':>10}{'GFLOP/s':>9}")
+    header = f"{'path':<34}{'allocation':>15}{'s/step':>8}{'shapes/s':>10}{'faults/step':>13}{'kernel s':>10}"
+    print(header + f"{'GFLOP/s':>9}")
     for cycle in (True, False):
-        for name, _, _ in settings:
+        for name in settings:
             t, faults, kernel = rows[name, cycle]
             path = "batched, cycle on (the default)" if cycle else "batched, no cycle"
-            print(f"{path:<34}{name:>30}{t:>8.2f}{B / t:>10.1f}{faults:>13.0f}{kernel:>10.2f}{flops[cycle] / t:>9.1f}")
+            print(f"{path:<34}{name:>15}{t:>8.2f}{B / t:>10.1f}{faults:>13.0f}{kernel:>10.2f}{flops[cycle] / t:>9.1f}")
     for cycle in (True, False):
-        t = [rows[name, cycle][0] for name, _, _ in settings]
-        print(f"cycle {'on ' if cycle else 'off'}: kept heap {t[0] / t[1]:.2f}x, threaded sparse {t[1] / t[2]:.2f}x "
-              f"more, {t[0] / t[2]:.2f}x in all; {flops[cycle]:.1f} GFLOP a step "
-              "(matrix products, forward and backward)")  # fmt: skip
+        t = [rows[name, cycle][0] for name in settings]
+        print(f"cycle {'on ' if cycle else 'off'}: retained vs glibc default {t[0] / t[1]:.2f}x faster; "
+              f"{flops[cycle]:.1f} GFLOP a step (matrix products, forward and backward)")  # fmt: skip
+    floors = [f"{flops[c] / gemm:.2f} s ({B * gemm / flops[c]:.1f} shapes/s) with the cycle {'on' if c else 'off'}"
+              for c in (True, False)]  # fmt: skip
+    print(f"matrix-product rate of the network's largest layer ({model.part_decoder.flat}, {int(parts * B)} rows, "
+          f"forward and both backward products): {gemm:.1f} GFLOP/s; at that rate a step would take "
+          + ", ".join(floors))  # fmt: skip
     t = t_plain_novertex
-    print(f"{'batched, no cycle, no vertex loss':<34}{settings[-1][0]:>30}{t:>8.2f}{B / t:>10.1f}")
-    print(f"{'per shape (reference), no cycle':<34}{settings[-1][0]:>30}{t_ref:>8.2f}{B / t_ref:>10.1f}")
+    print(f"{'batched, no cycle, no vertex loss':<34}{settings[-1]:>15}{t:>8.2f}{B / t:>10.1f}")
+    print(f"{'per shape (reference), no cycle':<34}{settings[-1]:>15}{t_ref:>8.2f}{B / t_ref:>10.1f}")
     print(f"batched vs per shape, both without cycle and vertex loss: {t_ref / t_plain_novertex:.1f}x faster")
+
+
+def gemm_rate(rows, layer, repeats=5):
+    """GFLOP/s of ``layer``'s three products (forward, input and weight gradients) on ``rows`` rows."""
+    x = torch.randn(rows, layer.in_features)
+    w = layer.weight.detach()
+    y = x @ w.t()
+    products = (lambda: x @ w.t(), lambda: y @ w, lambda: y.t() @ x)
+    for p in products:
+        p()
+    t = time.perf_counter()
+    for _ in range(repeats):
+        for p in products:
+            p()
+    return 3 * 2 * rows * layer.in_features * layer.out_features * repeats / (time.perf_counter() - t) / 1e9
 
 
 def _novertex_step(model, opt, items):

@@ -16,9 +16,7 @@ applied to the incoming gradient. On CPU it uses acapkit's cached sparse Cholesk
 on other devices a dense inverse held on the device (one matrix product per batch).
 """
 
-import os
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -82,47 +80,8 @@ class SparseOperator:
 def _sparse_product(A, x):
     if x.device.type != "cpu":
         return A @ x
-    return torch.from_numpy(csr_product(A, np.ascontiguousarray(x.detach().numpy()), torch.get_num_threads()))
-
-
-try:  # scipy's own CSR-times-dense kernel, which writes into an output it is given
-    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
-except ImportError:  # pragma: no cover - a scipy that moved it: one thread, as `A @ x`
-    _csr_matvecs = None
-
-_pool = (None, None)  # (pid, executor): a forked child makes its own
-
-
-def _executor(threads):
-    global _pool
-    pid, pool = _pool
-    if pid != os.getpid() or pool._max_workers != threads:
-        _pool = os.getpid(), ThreadPoolExecutor(threads, thread_name_prefix="csr_product")
-    return _pool[1]
-
-
-def csr_product(A, x, threads=1):
-    """``A @ x`` for a scipy CSR ``A`` ``(n_out, n_in)`` and C-contiguous ``x`` ``(n_in, k)``.
-
-    scipy's kernel runs on one thread (it releases the GIL): with ``threads > 1`` the
-    rows are split into blocks of equal non-zeros, each written in place by its own
-    thread. On 2 cores the part VAE's products (5402 x 8-entry rows times 1800-3700
-    columns) then take half the time; at one thread they were 16% of a training step.
-    """
-    k = x.shape[1] if x.ndim == 2 else 0
-    if threads < 2 or _csr_matvecs is None or A.dtype != x.dtype or A.nnz * k < 1 << 21:
-        return A @ x
-    y = np.zeros((A.shape[0], k), dtype=x.dtype)
-    bounds = np.searchsorted(A.indptr, np.linspace(0, A.nnz, threads + 1)[1:-1])
-    rows = np.unique(np.concatenate([[0], bounds, [A.shape[0]]]))
-    flat_x = x.ravel()
-
-    def block(r0, r1):
-        _csr_matvecs(r1 - r0, A.shape[1], k, A.indptr[r0 : r1 + 1], A.indices, A.data, flat_x, y[r0:r1].ravel())
-
-    for done in [_executor(threads).submit(block, r0, r1) for r0, r1 in zip(rows[:-1], rows[1:])]:
-        done.result()
-    return y
+    y = A @ np.ascontiguousarray(x.detach().numpy())
+    return torch.from_numpy(y)
 
 
 class _SparseApply(torch.autograd.Function):
@@ -184,9 +143,7 @@ class ACAPDecoder(torch.nn.Module):
         if B > self.chunk:  # a few parts at a time keep the elementwise work in cache (1000 at once: 6x slower)
             c = None if center is None else center.reshape(B, 3)
             parts = range(0, B, self.chunk)
-            return torch.cat(
-                [self(features[i : i + self.chunk], None if c is None else c[i : i + self.chunk]) for i in parts]
-            )
+            return torch.cat([self(features[i : i + self.chunk], None if c is None else c[i : i + self.chunk]) for i in parts])
         # (vertex, part) innermost, as acapkit's batched decode: entries (x, y, vertex, part)
         # are the right operand of rhs_by_vertex and the right-hand sides come out (vertex, (x, part))
         if features.device.type == "cpu" and not (torch.is_grad_enabled() and features.requires_grad):

@@ -5,7 +5,7 @@ torch = pytest.importorskip("torch")
 
 from acapkit import acap, deform  # noqa: E402
 from acapkit.template import box_mesh, get_template  # noqa: E402
-from dsgnet.acap_torch import ACAPDecoder, csr_product, deformation_from_features  # noqa: E402
+from dsgnet.acap_torch import ACAPDecoder, deformation_from_features  # noqa: E402
 
 T = get_template()
 
@@ -82,41 +82,3 @@ def test_no_grad_decode_with_numpy_entries_equals_the_differentiable_one():
         graph = ACAPDecoder()(x.clone().requires_grad_(True))  # T by torch ops
         assert fast.dtype == dtype and graph.requires_grad
         assert (fast - graph.detach()).abs().max().item() < tol
-
-
-def _random_csr(rng, n_out, n_in, dtype):
-    from scipy import sparse
-
-    A = sparse.random(n_out, n_in, density=0.01, random_state=np.random.RandomState(0), format="csr")
-    A = A.tolil()
-    A[n_out // 3] = 0  # empty rows, as a block boundary may fall on one
-    A[-1] = 0
-    return A.tocsr().astype(dtype)
-
-
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_threaded_csr_product_is_exactly_scipys(rng, dtype):
-    A = _random_csr(rng, 3000, 2000, dtype)
-    x = rng.normal(size=(2000, 300)).astype(dtype)
-    expected = A @ x
-    for threads in (1, 2, 3, 8):
-        assert np.array_equal(csr_product(A, x, threads), expected), threads
-    # mixed dtypes fall back to scipy's own product
-    other = np.float32 if dtype == np.float64 else np.float64
-    assert np.allclose(csr_product(A, x.astype(other), 2), expected, atol=1e-5)
-
-
-def _product_in_child(args):
-    A, x = args
-    return csr_product(A, x, 2)
-
-
-def test_threaded_csr_product_works_in_a_forked_child(rng):
-    import multiprocessing
-
-    A = _random_csr(rng, 3000, 2000, np.float32)
-    x = rng.normal(size=(2000, 300)).astype(np.float32)
-    csr_product(A, x, 2)  # the parent's pool exists before the fork
-    with multiprocessing.get_context("fork").Pool(1) as pool:
-        y = pool.apply_async(_product_in_child, ((A, x),)).get(timeout=60)
-    assert np.array_equal(y, A @ x)
