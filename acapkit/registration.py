@@ -39,6 +39,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from acapkit import acap, obb, rotations, topology
+from acapkit.cube import HALF_EXTENT
 from acapkit.errors import InputError
 from acapkit.proximity import closest_points_on_triangles, points_to_mesh_distance
 from acapkit.sample import sample_surface
@@ -484,7 +485,7 @@ def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005):
     def onto_outline(p):
         """In-plane positions on the inscribed ellipse, whether each one's ray meets the
         outline once, and the scale factor onto it."""
-        u = np.clip(p[:, plane] / 0.25, -1.0, 1.0)
+        u = np.clip(p[:, plane] / HALF_EXTENT, -1.0, 1.0)
         e = u * np.sqrt(1.0 - 0.5 * u[:, ::-1] ** 2) * half
         r = np.linalg.norm(e, axis=1)
         d = e / np.maximum(r, 1e-300)[:, None]
@@ -1143,21 +1144,27 @@ def _profile_placement(samples, rotation, size, axis, sections=16, passes=2):
     used = np.unique(slab)
     lo = np.array([local[slab == k][:, others].min(axis=0) for k in used])
     hi = np.array([local[slab == k][:, others].max(axis=0) for k in used])
-    for _ in range(passes):
-        lo[1:-1] = 0.25 * lo[:-2] + 0.5 * lo[1:-1] + 0.25 * lo[2:]
-        hi[1:-1] = 0.25 * hi[:-2] + 0.5 * hi[1:-1] + 0.25 * hi[2:]
+    lo, hi = _smooth_rows(lo, passes), _smooth_rows(hi, passes)
     centres = np.concatenate([[-half], -half + (used + 0.5) * (2.0 * half / sections), [half]])
     lo, hi = np.vstack([lo[:1], lo, lo[-1:]]), np.vstack([hi[:1], hi, hi[-1:]])
 
     def place(p):
         q = np.empty_like(p)
-        q[:, axis] = (p[:, axis] + 0.25) / 0.5 * 2.0 * half - half
+        q[:, axis] = (p[:, axis] + HALF_EXTENT) / (2.0 * HALF_EXTENT) * 2.0 * half - half
         for n, o in enumerate(others):
             a, b = np.interp(q[:, axis], centres, lo[:, n]), np.interp(q[:, axis], centres, hi[:, n])
-            q[:, o] = a + (p[:, o] + 0.25) / 0.5 * (b - a)
+            q[:, o] = a + (p[:, o] + HALF_EXTENT) / (2.0 * HALF_EXTENT) * (b - a)
         return q @ rotation.T
 
     return place
+
+
+def _smooth_rows(rows, passes):
+    """``rows`` ``(k, d)`` after ``passes`` of the 1/4, 1/2, 1/4 filter, the two end rows kept."""
+    rows = rows.copy()
+    for _ in range(passes):
+        rows[1:-1] = 0.25 * rows[:-2] + 0.5 * rows[1:-1] + 0.25 * rows[2:]
+    return rows
 
 
 def _bent_placement(samples, rotation, size, points=1500, sections=16, k=8):
@@ -1210,8 +1217,7 @@ def _bent_placement(samples, rotation, size, points=1500, sections=16, k=8):
     section[np.argsort(fiedler, kind="stable")] = np.arange(m) * sections // m
     count = np.bincount(section, minlength=sections)
     c = np.stack([np.bincount(section, P[:, i], sections) for i in range(3)], axis=1) / count[:, None]
-    for _ in range(2):
-        c[1:-1] = 0.25 * c[:-2] + 0.5 * c[1:-1] + 0.25 * c[2:]
+    c = _smooth_rows(c, 2)
     t0, t1 = _unit(c[1] - c[0]), _unit(c[-1] - c[-2])
     e0 = max(0.0, -float(((P[section == 0] - c[0]) @ t0).min()))
     e1 = max(0.0, float(((P[section == sections - 1] - c[-1]) @ t1).max()))
@@ -1241,12 +1247,12 @@ def _bent_placement(samples, rotation, size, points=1500, sections=16, k=8):
     half = np.median(extent[np.bincount(near, minlength=len(c)) > 0], axis=0)
 
     def place(p):
-        s = np.clip((p[:, a] + 0.25) / 0.5, 0.0, 1.0) * arclen[-1]
+        s = np.clip((p[:, a] + HALF_EXTENT) / (2.0 * HALF_EXTENT), 0.0, 1.0) * arclen[-1]
         i = np.clip(np.searchsorted(arclen, s, side="right") - 1, 0, len(seg) - 1)
         u = ((s - arclen[i]) / seg_len[i])[:, None]
         frame = (1.0 - u)[:, :, None] * frames[i] + u[:, :, None] * frames[i + 1]
         q = np.zeros_like(p)
-        q[:, others] = p[:, others] / 0.25 * half
+        q[:, others] = p[:, others] / HALF_EXTENT * half
         return c[i] + u * seg[i] + np.einsum("nij,nj->ni", frame, q)
 
     return place
