@@ -134,6 +134,15 @@ def cad_l_corner(leg=0.3, arm=0.25, thickness=0.04, depth=0.05):
     return _outward(np.vstack([bottom, top]), faces)
 
 
+def t_soup():
+    """A T of two boxes given as one soup, 24 faces: the stem's top face lies on the bar's
+    bottom face inside it (a branching part, as modelling tools export unions)."""
+    bar, stem = trimesh.creation.box([0.3, 0.04, 0.05]), trimesh.creation.box([0.04, 0.25, 0.05])
+    stem.apply_translation([0.0, -0.145, 0.0])
+    t = trimesh.util.concatenate([bar, stem])
+    return np.asarray(t.vertices), np.asarray(t.faces)
+
+
 def face_soup(vertices, faces, seed=0):
     """The same surface as a face soup: every face with its own three vertex copies,
     faces shuffled and one in three wound the other way (as many exporters write)."""

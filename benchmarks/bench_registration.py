@@ -68,14 +68,6 @@ def registration_at(revision):
     return module
 
 
-def t_soup():
-    """A T of two boxes given as one soup (the stem's top face lies on the bar's bottom face)."""
-    bar, stem = trimesh.creation.box([0.3, 0.04, 0.05]), trimesh.creation.box([0.04, 0.25, 0.05])
-    stem.apply_translation([0.0, -0.145, 0.0])
-    t = trimesh.util.concatenate([bar, stem])
-    return np.asarray(t.vertices), np.asarray(t.faces)
-
-
 def cad_table(parts, versions):
     """One row per part and version (``{label: registration module}``), versions alternating."""
     print(f"{'part':18s} {'version':>8s} {'faces':>5s} {'cpu s':>6s} {'start':>7s} {'inv':>4s} {'min det':>8s} "
@@ -156,7 +148,7 @@ def main():
         module.register(*procedural.cylinder())  # build the template caches once
     if args.only in (None, "cad"):
         print("== CAD-like low-poly parts (acapkit.procedural.CAD_PARTS, the L-bracket, a T soup)")
-        cad_table({**procedural.CAD_PARTS, "L-bracket": procedural.l_bracket, "T soup": t_soup}, versions)
+        cad_table({**procedural.CAD_PARTS, "L-bracket": procedural.l_bracket, "T soup": procedural.t_soup}, versions)
     if args.only in (None, "flat"):
         print("== flat parts (zero thickness)")
         cad_table(flat_parts(), versions)

@@ -187,19 +187,8 @@ def test_round_trip_is_exact_for_a_similarity_and_large_for_a_fold():
     assert registration.acap_round_trip(folded).max() > 1e-2
 
 
-def _t_soup():
-    """A T of two boxes given as one soup (they touch inside it: the stem's top face lies
-    on the bar's bottom face)."""
-    import trimesh
-
-    bar, stem = trimesh.creation.box([0.3, 0.04, 0.05]), trimesh.creation.box([0.04, 0.25, 0.05])
-    stem.apply_translation([0.0, -0.145, 0.0])
-    t = trimesh.util.concatenate([bar, stem])
-    return np.asarray(t.vertices), np.asarray(t.faces)
-
-
 def test_t_soup_registers_without_folds_from_its_profile():
-    v, f = _t_soup()
+    v, f = procedural.t_soup()
     r = registration.register(v, f, FAST).report
     # the centre curve runs through two of the three arms: that bent start left the third
     # uncovered (Chamfer 2.2e-2, Hausdorff 0.33, min det -0.10); the box following the
@@ -210,7 +199,7 @@ def test_t_soup_registers_without_folds_from_its_profile():
 
 
 def test_profile_placement_follows_the_cross_sections_without_folds():
-    v, f = _t_soup()
+    v, f = procedural.t_soup()
     from acapkit.sample import sample_surface
 
     samples = sample_surface(v - [0.0, -0.125, 0.0], f, 20000, 0)  # centred on its box
