@@ -730,7 +730,7 @@ def encode(reference_vertices, faces, deformed_vertices, consistency="global"):
     return pack_features(omega, S)
 
 
-def decode(features, reference=None, center=None, chunk=4):
+def decode(features, reference=None, center=None, chunk=4, check_finite=True):
     """Vertex positions from ACAP features.
 
     Parameters
@@ -749,6 +749,10 @@ def decode(features, reference=None, center=None, chunk=4):
       Parts decoded together (their ``3 chunk`` coordinates share one product and one
       Cholesky solve); small chunks keep the elementwise work in cache and bound memory
       on large batches (4-6 measured fastest here).
+    check_finite : bool
+      Raise :class:`~acapkit.errors.InputError` on NaN or infinite features (default);
+      False lets them through to NaN vertices, for callers that check their own results
+      (a training loss).
 
     Returns
     -------
@@ -771,7 +775,7 @@ def decode(features, reference=None, center=None, chunk=4):
     mean = np.full(n, 1.0 / n)
     for lo in range(0, len(f), chunk):
         part = f[lo : lo + chunk]
-        if not np.isfinite(part).all():  # chunk by chunk, while it is in cache
+        if check_finite and not np.isfinite(part).all():  # chunk by chunk, while it is in cache
             raise InputError("features", "contain NaN or infinite values")
         k = len(part)
         p = ref.decode_columns(part)  # (n, 3k): [vertex, (x, part)]

@@ -117,26 +117,22 @@ def decode_numpy_before(ref, features, chunk=4):
 
 
 def decode_torch_before(decoder, features):
-    """Baseline: the torch decode before this change (the same entries of ``T``, rows
-    (part, x), transposed for the 24k-entry :attr:`rhs_blocks`; columns (part, x))."""
+    """Baseline: the no-gradient torch decode before this change: chunks of
+    ``decoder.chunk`` parts, ``T`` from acapkit's numpy kernels, then the torch module's
+    own right-hand-side product, pinned solve and re-centring, concatenated."""
     import torch
 
-    from dsgnet.acap_torch import _gradient_entries
+    from dsgnet.acap_torch import _PinnedSolve
 
     out = []
-    blocks = decoder.reference.rhs_blocks.astype(torch.empty((), dtype=features.dtype).numpy().dtype)
     for lo in range(0, len(features), decoder.chunk):
         x = features[lo : lo + decoder.chunk]
         B, n = x.shape[:2]
-        T = torch.stack(_gradient_entries(x.permute(2, 0, 1)), dim=1).reshape(3 * B, 3 * n)
-        b = blocks @ np.ascontiguousarray(T.T.numpy())
-        p = np.empty((n, 3 * B))
-        p[0] = 0.0
-        decoder.reference.solve_pinned(b[1:], out=p[1:])
-        p = torch.as_tensor(p, dtype=x.dtype)
+        T = torch.from_numpy(acap.batch_gradient_entries(x.numpy())).reshape(9 * n, B)
+        p = _PinnedSolve.apply(decoder._rhs(T).reshape(n, 3 * B), decoder)
         target = decoder.reference_mean.to(p).expand(B, 3)
-        p = p + (target.reshape(1, 3 * B) - p.mean(dim=0, keepdim=True))
-        out.append(p.reshape(n, B, 3).permute(1, 0, 2))
+        p = p + (target.T.reshape(1, 3 * B) - p.mean(dim=0, keepdim=True))
+        out.append(p.reshape(n, 3, B).permute(2, 0, 1))
     return torch.cat(out)
 
 
@@ -268,9 +264,9 @@ def main():
                 same = (decoder(x[:16]) - decode_torch_before(decoder, x[:16])).abs().max().item() / diag
             name = str(dtype)[6:]
             print(f"  torch {name:7s}        {per_part(t_torch, w_torch)}   CPU, all {args.parts} in one call "
-                  f"(chunks of {decoder.chunk})")  # fmt: skip
-            print(f"  torch {name:7s} before {per_part(t_tb, w_tb)}   baseline: rows (part, x), T transposed for "
-                  f"rhs_blocks; same result to {same:.1e} of the diagonal; ratio {t_tb / t_torch:.2f}")  # fmt: skip
+                  "(acapkit's numpy decode, no gradient)")  # fmt: skip
+            print(f"  torch {name:7s} before {per_part(t_tb, w_tb)}   baseline: chunks of {decoder.chunk}, numpy T, "
+                  f"torch product, solve and re-centring; same result to {same:.1e} of the diagonal; ratio {t_tb / t_torch:.2f}")  # fmt: skip
     except ImportError:
         print("  torch  not installed")
 

@@ -6,9 +6,10 @@ pinned, re-centred to the part centre. The operators come from acapkit's
 :class:`~acapkit.acap.ACAPReference` (nothing geometric is re-derived here) and the
 module is tested against the numpy decode.
 
-Without a gradient to keep (inference, ``torch.no_grad``) on the CPU, ``T`` comes from
-acapkit's numpy kernels (:func:`acapkit.acap.batch_gradient_entries`, 2x faster than the
-torch ops); with one, from torch ops in the same layout (tested against each other).
+Without a gradient to keep (inference, ``torch.no_grad``) on the CPU the whole decode is
+acapkit's numpy one (:func:`acapkit.acap.decode`; its float32 kernels are 1.1-1.3x faster
+than the torch ops); with one, ``T`` comes from torch ops in the same layout (tested
+against each other).
 
 The solve is linear with a symmetric matrix, so its backward pass is the same solve
 applied to the incoming gradient. On CPU it uses acapkit's cached sparse Cholesky
@@ -140,16 +141,20 @@ class ACAPDecoder(torch.nn.Module):
         if features.dim() != 3 or features.shape[1:] != (self.n_vertices, 9):
             raise ValueError(f"features must be (B, {self.n_vertices}, 9), got {tuple(features.shape)}")
         B, n = features.shape[:2]
+        inputs = (features,) if center is None else (features, center)
+        keep_graph = torch.is_grad_enabled() and any(x.requires_grad for x in inputs)
+        if features.device.type == "cpu" and not keep_graph:
+            # nothing to differentiate: acapkit's numpy decode (its float32 kernels beat the ops below)
+            c = None if center is None else center.detach().reshape(B, 3).numpy()
+            v = acap.decode(features.detach().numpy(), self.reference, c, check_finite=False)
+            return torch.from_numpy(v).to(features.dtype)
         if B > self.chunk:  # a few parts at a time keep the elementwise work in cache (1000 at once: 6x slower)
             c = None if center is None else center.reshape(B, 3)
-            parts = range(0, B, self.chunk)
-            return torch.cat([self(features[i : i + self.chunk], None if c is None else c[i : i + self.chunk]) for i in parts])
+            spans = [slice(i, i + self.chunk) for i in range(0, B, self.chunk)]
+            return torch.cat([self(features[s], None if c is None else c[s]) for s in spans])
         # (vertex, part) innermost, as acapkit's batched decode: entries (x, y, vertex, part)
         # are the right operand of rhs_by_vertex and the right-hand sides come out (vertex, (x, part))
-        if features.device.type == "cpu" and not (torch.is_grad_enabled() and features.requires_grad):
-            T = torch.from_numpy(acap.batch_gradient_entries(features.detach().numpy())).reshape(9 * n, B)
-        else:
-            T = torch.stack(_gradient_entries(features.permute(2, 1, 0))).reshape(9 * n, B)
+        T = torch.stack(_gradient_entries(features.permute(2, 1, 0))).reshape(9 * n, B)
         b = self._rhs(T).reshape(n, 3 * B)
         p = _PinnedSolve.apply(b, self)
         target = self.reference_mean.to(p).expand(B, 3) if center is None else center.reshape(B, 3)

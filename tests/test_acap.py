@@ -221,6 +221,8 @@ def test_bad_inputs_name_the_reason():
     batch[5, 17, 8] = np.inf  # in the last chunk, in a channel the right-hand side may drop
     with pytest.raises(InputError, match="NaN or infinite"):
         acap.decode(batch, chunk=4)
+    unchecked = acap.decode(batch, chunk=4, check_finite=False)  # NaN vertices for that part only
+    assert not np.isfinite(unchecked[5]).all() and np.isfinite(unchecked[:5]).all()
     v, f = box_mesh(segments=1)
     two = (np.vstack([v, v + 3.0]), np.vstack([f, f + len(v)]))
     with pytest.raises(InputError, match="2 pieces"):

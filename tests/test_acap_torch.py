@@ -73,12 +73,25 @@ def test_large_batches_are_decoded_in_chunks_with_the_same_result():
     assert torch.isfinite(x.grad).all()
 
 
-def test_no_grad_decode_with_numpy_entries_equals_the_differentiable_one():
+def test_no_grad_decode_through_numpy_equals_the_differentiable_one():
     f = sample_features()
     for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
         x = torch.tensor(f, dtype=dtype)
         with torch.no_grad():
-            fast = ACAPDecoder()(x)  # T by acapkit's numpy kernels
+            fast = ACAPDecoder()(x)  # acapkit's numpy decode
         graph = ACAPDecoder()(x.clone().requires_grad_(True))  # T by torch ops
         assert fast.dtype == dtype and graph.requires_grad
         assert (fast - graph.detach()).abs().max().item() < tol
+
+
+def test_no_grad_decode_lets_nan_through_and_a_centre_with_a_gradient_keeps_the_graph():
+    f = torch.tensor(sample_features())
+    f[1, 7, 4] = float("nan")
+    with torch.no_grad():
+        v = ACAPDecoder()(f)  # a diverged network's output: NaN vertices, as the graph path gives
+    assert torch.isnan(v[1]).any() and torch.isfinite(v[[0, 2]]).all()
+    centers = torch.zeros(3, 3, requires_grad=True)
+    out = ACAPDecoder()(f[[0, 2]], centers[:2])
+    assert out.requires_grad
+    out.sum().backward()
+    assert torch.isfinite(centers.grad[:2]).all() and centers.grad[:2].abs().max() > 0
