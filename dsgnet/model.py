@@ -51,6 +51,7 @@ from dsgnet.modules import (
     box_points,
     kl_divergence,
     part_squared_error,
+    part_squared_error_and_parts,
     point_chamfer,
     world_size,
 )
@@ -195,14 +196,16 @@ class DSGNet(nn.Module):
 
     # -- encoding ---------------------------------------------------------------------
 
-    def encode_parts(self, batch, codes, features, centers):
+    def encode_parts(self, batch, codes, features, centers, pooled=False):
         """Enc_PG of every part in one call (a leaf's condition is its own leaf code, known up front).
 
+        ``pooled``: ``features`` are the pooled ones :meth:`decode_leaf_geometry` gives with ``pooled``.
         Returns the condition ``(P, feat)`` and the encoder's output ``(P, feat)``, which
         :attr:`part_sampler` turns into the part code.
         """
         cond = act(self.struct_leaf(codes[_part_nodes(batch)]))
-        return cond, self.part_encoder(features, centers, scale_grad(cond, self.config.structure_grad_geometry))
+        return cond, self.part_encoder(features, centers, scale_grad(cond, self.config.structure_grad_geometry),
+                                       pooled=pooled)  # fmt: skip
 
     def encode(self, batch, codes=None, features=None, centers=None, edges=None, part_geometry=None):
         """Root features ``(B, feat), (B, feat)`` (structure, geometry) of a batch's trees.
@@ -290,10 +293,13 @@ class DSGNet(nn.Module):
         # every leaf's geometry in one Dec_PG call, in part order: it lines up with the batch's features
         X, c = self.decode_leaf_geometry(*_in_part_order(leaf_inputs))
         shapes = batch.shape[_part_nodes(batch)]
-        add("geometry", part_squared_error(X, features) + (c - batch.centers).pow(2).sum(-1), shapes)
         sel = torch.nonzero(batch.vertex_mask)[:, 0]
-        if batch.vertices is not None and len(sel):  # one differentiable ACAP decode for the whole batch
-            v = self.acap(self.denormalize(X.index_select(1, sel).transpose(0, 1)), c[sel])
+        if batch.vertices is None:
+            sel = sel[:0]
+        error, X_sel = part_squared_error_and_parts(X, features, sel)  # X_sel: the vertex loss's parts
+        add("geometry", error + (c - batch.centers).pow(2).sum(-1), shapes)
+        if len(sel):  # one differentiable ACAP decode for the whole batch
+            v = self.acap(self.denormalize(X_sel.transpose(0, 1)), c[sel])
             add("vertex", (v - batch.vertices[sel]).pow(2).sum(-1).mean(-1), shapes[sel])
         return {name: terms[name] for name in RECON_TERMS}, trace
 
@@ -332,9 +338,13 @@ class DSGNet(nn.Module):
             context = torch.cat([torch.sigmoid(sd["exists"])[..., None], labels], dim=-1).detach()
         return self.geom_decoder(fg, edges=sd["edge_list"], context=context)
 
-    def decode_leaf_geometry(self, geometry, structure):
-        """Dec_PG: ``(n, feat), (n, feat) -> (V, n, 9)`` normalised vertex-major features, ``(n, 3)`` centres."""
-        return self.part_decoder(geometry, scale_grad(structure, self.config.structure_grad_geometry))
+    def decode_leaf_geometry(self, geometry, structure, pooled=False):
+        """Dec_PG: ``(n, feat), (n, feat) -> (V, n, 9)`` normalised vertex-major features, ``(n, 3)`` centres.
+
+        ``pooled``: the features as Enc_PG's first layer pools them, ``(2 Vc, n, 9)``
+        (:class:`~dsgnet.modules.PartDecoder`), for re-encoding without the full resolution.
+        """
+        return self.part_decoder(geometry, scale_grad(structure, self.config.structure_grad_geometry), pooled=pooled)
 
     # -- decoding without ground truth ---------------------------------------------------
 
@@ -424,7 +434,8 @@ class DSGNet(nn.Module):
     def decode_geometry_along(self, batch, trace, z_g):
         """Leaf geometry decoded from ``z_g`` along the structure a decode traced.
 
-        Returns normalised vertex-major features ``(V, P, 9)`` and centres ``(P, 3)`` for the batch's leaves.
+        Returns the batch's leaves' features pooled for Enc_PG ``(2 Vc, P, 9)`` (the cycle
+        only re-encodes them; :meth:`decode_leaf_geometry`) and centres ``(P, 3)``.
         """
         fg = act(self.geom_root(z_g))
         leaf_inputs = []
@@ -434,7 +445,7 @@ class DSGNet(nn.Module):
             child = torch.arange(tr["clo"], tr["chi"], device=cpos.device)
             leaf_inputs.append(_leaf_inputs(batch, gd, sd, child, cpos, slot))
             fg = _pick(gd["children"], cpos, slot)
-        return self.decode_leaf_geometry(*_in_part_order(leaf_inputs))
+        return self.decode_leaf_geometry(*_in_part_order(leaf_inputs), pooled=True)
 
     def traced_structure(self, batch, trace):
         """Soft label codes ``(N, n_labels + K)`` and predicted relations ``(E, 3)`` of a traced decode.
@@ -519,9 +530,10 @@ class DSGNet(nn.Module):
         """The Cycled Disentanglement terms ``cycle_code`` and ``cycle_recon``, per shape ``(B,)``."""
         B = batch.n_shapes
         perm = torch.roll(torch.arange(B, device=z_s.device), -1)
-        X_c, c_c = self.decode_geometry_along(batch, trace, z_g[perm])
+        pooled_c, c_c = self.decode_geometry_along(batch, trace, z_g[perm])
         codes_c, edges_c = self.traced_structure(batch, trace)
-        s_root, g_root = self.encode(batch, codes=codes_c, features=X_c, centers=c_c, edges=edges_c)
+        geometry_c = self.part_sampler.mu(self.encode_parts(batch, codes_c, pooled_c, c_c, pooled=True)[1])
+        s_root, g_root = self.encode(batch, codes=codes_c, edges=edges_c, part_geometry=geometry_c)
         s_c = self.struct_sampler.mean(s_root, reuse_batch_stats=True)
         g_c = self.geom_sampler.mean(g_root, reuse_batch_stats=True)
         code = (s_c - mu_s.detach()).pow(2).sum(-1) + (g_c - mu_g[perm].detach()).pow(2).sum(-1)

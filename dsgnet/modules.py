@@ -123,7 +123,12 @@ class MeshConv(nn.Module):
         ``D conv(x) = W_s (D x) + W_n (D M x) + b``: one sparse product over the fine
         vertices, the weights applied at the coarse ones. ``(V, P, c_in) -> (Vc, P, c_out)``.
         """
-        own, neighbors = pool(x).chunk(2)
+        return self.from_pooled(pool(x))
+
+    def from_pooled(self, px):
+        """:meth:`pooled` given ``px = pool(x)`` ``(2 Vc, P, c_in)`` (which
+        :attr:`MeshPyramid.roundtrip` makes from coarse features)."""
+        own, neighbors = px.chunk(2)
         return narrow_linear(self.own, own) + narrow_linear(self.neighbors, neighbors)
 
     def unpooled(self, h, unpool):
@@ -158,8 +163,10 @@ class PartEncoder(nn.Module):
         self.flat = nn.Linear(pyramid.n_coarse * c2, hidden)
         self.out = nn.Linear(hidden + 3 + cond, feat)
 
-    def forward(self, features, centers, cond):
-        h = act(self.conv2(act(self.conv1.pooled(features, self.pyramid.pool))))
+    def forward(self, features, centers, cond, pooled=False):
+        """``pooled``: ``features`` is already ``pyramid.pool`` of them, ``(2 Vc, P, 9)`` (see :class:`PartDecoder`)."""
+        first = self.conv1.from_pooled(features) if pooled else self.conv1.pooled(features, self.pyramid.pool)
+        h = act(self.conv2(act(first)))
         h = act(self.flat(h.transpose(0, 1).reshape(len(centers), -1)))
         return act(self.out(torch.cat([h, centers, cond], dim=-1)))
 
@@ -182,11 +189,15 @@ class PartDecoder(nn.Module):
         self.conv2 = MeshConv(c1, 9, pyramid.fine)
         self.center = nn.Sequential(nn.Linear(feat + cond, hidden), nn.LeakyReLU(SLOPE), nn.Linear(hidden, 3))
 
-    def forward(self, feat, cond):
+    def forward(self, feat, cond, pooled=False):
+        """``pooled``: return ``pyramid.pool`` of the features ``(2 Vc, P, 9)``, what
+        :class:`PartEncoder` reads first, without the full-resolution features (the
+        cycle re-encodes decoded parts): pool after unpool is one sparse operator,
+        :attr:`MeshPyramid.roundtrip`, with fewer entries than the two."""
         x = torch.cat([feat, cond], dim=-1)
         h = act(self.flat(act(self.inp(x)))).reshape(len(x), self.pyramid.n_coarse, self.c2)
         h = act(self.conv1(h.transpose(0, 1).contiguous()))
-        return self.conv2.unpooled(h, self.pyramid.unpool), self.center(x)
+        return self.conv2.unpooled(h, self.pyramid.roundtrip if pooled else self.pyramid.unpool), self.center(x)
 
 
 class MeshPyramid:
@@ -194,7 +205,8 @@ class MeshPyramid:
 
     ``fine``, ``coarse``: neighbour means ``M`` on the template and on the half-resolution
     cube; ``pool = [D ; D M]`` ``(2 Vc, V)`` and ``unpool = [U, M U]`` ``(V, 2 Vc)``, the
-    pooling of :func:`grid_pooling` fused with the template's neighbour mean.
+    pooling of :func:`grid_pooling` fused with the template's neighbour mean;
+    ``roundtrip = pool unpool`` ``(2 Vc, 2 Vc)``, coarse to coarse.
     """
 
     def __init__(self):
@@ -206,6 +218,7 @@ class MeshPyramid:
         self.coarse = VertexOperator(mesh_mean_operator(cv, cf))
         self.pool = VertexOperator(sparse.vstack([down, down @ mean]))
         self.unpool = VertexOperator(sparse.hstack([up, mean @ up]))
+        self.roundtrip = VertexOperator(self.pool.matrix @ self.unpool.matrix)  # 67k entries, the two 86k
         self.n_coarse = len(cv)
 
 
@@ -505,18 +518,21 @@ def kl_divergence(mu, logvar):
 
 class _PartSquaredError(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, target):
+    def forward(ctx, x, target, parts):
         d = x - target
-        ctx.save_for_backward(d)
+        ctx.save_for_backward(d, parts)
         V, P, C = d.shape
         # sum over vertices as rows of one (V, P C) matrix: 2x faster than over dims (0, 2), and more exact
-        return (d * d).reshape(V, P * C).sum(0).reshape(P, C).sum(1) / (V * C)
+        return (d * d).reshape(V, P * C).sum(0).reshape(P, C).sum(1) / (V * C), x.index_select(1, parts)
 
     @staticmethod
-    def backward(ctx, grad):
-        (d,) = ctx.saved_tensors
+    def backward(ctx, grad, grad_parts):
+        d, parts = ctx.saved_tensors
         g = d * (grad * (2.0 / (d.shape[0] * d.shape[2])))[None, :, None]
-        return g, (-g if ctx.needs_input_grad[1] else None)
+        grad_target = -g if ctx.needs_input_grad[1] else None
+        if grad_parts is not None and len(parts):
+            g.index_add_(1, parts, grad_parts)
+        return g, grad_target, None
 
 
 def part_squared_error(x, target):
@@ -525,7 +541,15 @@ def part_squared_error(x, target):
     The same as ``(x - target).pow(2).mean((0, 2))`` in three passes over the features
     instead of autograd's seven (the ACAP term runs over a million vertex rows a batch).
     """
-    return _PartSquaredError.apply(x, target)
+    return _PartSquaredError.apply(x, target, x.new_zeros(0, dtype=torch.long))[0]
+
+
+def part_squared_error_and_parts(x, target, parts):
+    """:func:`part_squared_error` ``(P,)`` and ``x.index_select(1, parts)`` ``(V, k, C)``, as one
+    autograd node: ``x``'s gradient is then made in one pass, where a separate
+    ``index_select`` would fill a full-size zero gradient that autograd then adds.
+    """
+    return _PartSquaredError.apply(x, target, parts)
 
 
 # -- boxes as points ---------------------------------------------------------------------

@@ -15,10 +15,13 @@ from dsgnet.modules import (
     LatentNorm,
     MeshConv,
     MeshPyramid,
+    PartDecoder,
+    PartEncoder,
     VertexOperator,
     grid_pooling,
     narrow_linear,
     part_squared_error,
+    part_squared_error_and_parts,
     scatter_max,
 )
 from dsgnet.train import pair_items
@@ -235,6 +238,24 @@ def test_fused_resolution_changes_equal_the_plain_convolution():
         torch.testing.assert_close(a, b)
 
 
+def test_pooled_decode_re_encodes_as_the_full_resolution_one():
+    # the cycle re-encodes decoded parts through pool(unpool(.)) as one operator
+    torch.manual_seed(0)
+    pyramid = MeshPyramid()
+    dec, enc = PartDecoder(pyramid, 16, 32).double(), PartEncoder(pyramid, 16, 32).double()
+    feat = torch.randn(3, 32, dtype=torch.float64, requires_grad=True)
+    cond = torch.randn(3, 16, dtype=torch.float64)
+    X, c = dec(feat, cond)
+    pooled, c2 = dec(feat, cond, pooled=True)
+    assert X.shape == (5402, 3, 9) and pooled.shape == (2 * 1352, 3, 9)
+    torch.testing.assert_close(pooled, pyramid.pool(X))
+    plain, fused = enc(X, c, cond), enc(pooled, c2, cond, pooled=True)
+    torch.testing.assert_close(fused, plain)
+    g = torch.randn_like(plain)
+    for a, b in zip(*(torch.autograd.grad(y, [feat, dec.conv2.own.weight], g) for y in (fused, plain))):
+        torch.testing.assert_close(a, b)
+
+
 @pytest.mark.parametrize("rows, bias", [(1352 * 3, True), (1352 * 3, False), (7, True)])
 def test_narrow_linear_is_the_linear_layer(rows, bias):
     torch.manual_seed(0)
@@ -270,6 +291,16 @@ def test_part_squared_error_and_its_gradient():
     torch.testing.assert_close(ours, plain)
     g = torch.randn(4, dtype=torch.float64)
     torch.testing.assert_close(torch.autograd.grad(ours, x, g)[0], torch.autograd.grad(plain, x, g)[0])
+    # with the picked parts: the same values and one gradient for both uses of x
+    parts = torch.tensor([3, 1])
+    error, picked = part_squared_error_and_parts(x, target, parts)
+    torch.testing.assert_close(error, plain)
+    torch.testing.assert_close(picked, x[:, [3, 1]])
+    gp = torch.randn(50, 2, 9, dtype=torch.float64)
+    plain = (x - target).pow(2).mean((0, 2))
+    expected = torch.autograd.grad((plain * g).sum() + (x.index_select(1, parts) * gp).sum(), x)[0]
+    torch.testing.assert_close(torch.autograd.grad((error * g).sum() + (picked * gp).sum(), x)[0], expected)
+    assert torch.autograd.gradcheck(lambda y: part_squared_error_and_parts(y, target, parts), (x,))
 
 
 # -- bad input, caught before training ----------------------------------------------------
