@@ -143,6 +143,17 @@ def t_soup():
     return np.asarray(t.vertices), np.asarray(t.faces)
 
 
+def flat_ring(sections=16, inner=0.125, outer=0.25):
+    """A zero-thickness annulus in the plane z = 0, ``2 sections`` vertices and faces: a
+    flat part with a hole (a washer, a chair's ring), whose outline is two loops."""
+    a = np.linspace(0.0, 2.0 * np.pi, sections, endpoint=False)
+    ring = np.column_stack([np.cos(a), np.sin(a), np.zeros(sections)])
+    i = np.arange(sections)
+    j = (i + 1) % sections
+    faces = np.concatenate([np.column_stack([i, j, sections + j]), np.column_stack([i, sections + j, sections + i])])
+    return np.vstack([outer * ring, inner * ring]), faces
+
+
 def face_soup(vertices, faces, seed=0):
     """The same surface as a face soup: every face with its own three vertex copies,
     faces shuffled and one in three wound the other way (as many exporters write)."""

@@ -454,7 +454,7 @@ def _outline_samples(vertices, faces, axis, count, seed):
 
 def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005):
     """The box mapped onto a flat part's outline, as a placement function, or None where
-    the outline is not star-shaped from the box's centre.
+    the outline is not star-shaped from the box's centre (holes are spanned: :func:`_outer_loop`).
 
     In the plane, the box's rectangle is mapped onto the ellipse inscribed in it by the
     square-to-disc "elliptical grid" map ``(u sqrt(1 - v^2 / 2), v sqrt(1 - u^2 / 2))``
@@ -478,7 +478,7 @@ def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005):
     a, b, _ = _outline_edges(vertices, faces, rotation[:, k])
     if len(a) < 3:
         return None
-    a, b = (a @ rotation)[:, plane], (b @ rotation)[:, plane]
+    a, b = _outer_loop((a @ rotation)[:, plane], (b @ rotation)[:, plane])
     half = 0.5 * size[plane]
     origin = np.zeros(2)
 
@@ -507,6 +507,32 @@ def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005):
         return x @ rotation.T
 
     return place
+
+
+def _outer_loop(a, b):
+    """The outline's segments ``a -> b`` ``(e, 2)`` that bound the part from outside.
+
+    The outline of a flat part with holes (a ring) is several closed loops; the box is
+    mapped onto the outer one and spans the holes (the template is a closed surface:
+    every fold-free fit of it does). Loops are the connected pieces of the segments;
+    the outer one is the widest, and the others are holes if their bounding boxes lie in
+    its own. Otherwise (separate pieces side by side) all segments are returned, and no
+    ray from the centre meets them once.
+    """
+    ends, ids = np.unique(np.round(np.vstack([a, b]), 12), axis=0, return_inverse=True)
+    ids = ids.ravel()
+    n = len(a)
+    graph = sp.coo_matrix((np.ones(n), (ids[:n], ids[n:])), shape=(len(ends), len(ends)))
+    count, piece = connected_components(graph, directed=False)
+    if count == 1:
+        return a, b
+    loop = piece[ids[:n]]
+    lo = np.array([a[loop == i].min(axis=0) for i in range(count)])
+    hi = np.array([a[loop == i].max(axis=0) for i in range(count)])
+    outer = int(np.argmax((hi - lo).prod(axis=1)))
+    if not ((lo >= lo[outer]).all() and (hi <= hi[outer]).all()):
+        return a, b
+    return a[loop == outer], b[loop == outer]
 
 
 def _ray_hits_2d(origin, directions, a, b, chunk_entries=2**21):

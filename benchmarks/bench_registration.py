@@ -45,7 +45,7 @@ def amberg(vertices, faces):
 
 
 def flat_parts():
-    """Zero-thickness parts: the template squashed flat, a two-triangle rectangle, a disc."""
+    """Zero-thickness parts: the template squashed flat, a two-triangle rectangle, a disc, a ring."""
     t = get_template()
     a = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
     disc_v = np.vstack([[0.0, 0.0, 0.0], np.column_stack([0.2 * np.cos(a), 0.2 * np.sin(a), 0.0 * a])])
@@ -55,6 +55,7 @@ def flat_parts():
         "flat rectangle": lambda: (np.array([[0, 0, 0], [0.5, 0, 0], [0.5, 0.3, 0], [0, 0.3, 0.0]]),
                                    np.array([[0, 1, 2], [0, 2, 3]])),  # fmt: skip
         "flat disc": lambda: (disc_v, disc_f),
+        "flat ring": procedural.flat_ring,
     }
 
 

@@ -157,7 +157,7 @@ def _disc(sections=64, radius=0.2):
     return v, np.array([[0, i + 1, (i + 1) % sections + 1] for i in range(sections)])
 
 
-def test_radial_placement_is_fold_free_on_a_disc_and_needs_a_star_shaped_outline():
+def test_radial_placement_is_fold_free_on_a_disc_spans_holes_and_needs_a_star_shaped_outline():
     v, f = _disc()
     size, B = np.array([0.4, 0.4, 1.6e-3]), np.diag([0.8, 0.8, 3.2e-3])  # the disc's box, and the template in it
     place = registration._radial_placement(v, f, np.eye(3), size, B)
@@ -168,13 +168,15 @@ def test_radial_placement_is_fold_free_on_a_disc_and_needs_a_star_shaped_outline
     r = np.linalg.norm(x[:, :2], axis=1)
     assert np.all(r[rim] > 0.2 * np.cos(np.pi / 64) - 1e-12) and np.all(r[rim] < 0.2 * 1.006)  # on the 64-gon
     assert np.abs(x[:, 2] - level.vertices[:, 2] * 3.2e-3).max() < 1e-15  # nothing moves across the plane
-    ring = []  # an annulus: rays from its centre cross the outline twice
-    circle = _disc(16, 0.25)[0][1:]
-    v = np.vstack([circle, 0.5 * circle])
-    for i in range(16):
-        j = (i + 1) % 16
-        ring += [[i, j, 16 + j], [i, 16 + j, 16 + i]]
-    assert registration._radial_placement(v, np.array(ring), np.eye(3), size, B) is None
+    # a ring: its outline is two loops; the box goes onto the outer one and spans the hole
+    v, f = procedural.flat_ring(64, 0.1, 0.2)
+    x = registration._radial_placement(v, f, np.eye(3), size, B)(level.vertices)
+    assert not registration._folded_faces(level, x).any()
+    assert np.all(np.linalg.norm(x[rim, :2], axis=1) > 0.2 * np.cos(np.pi / 64) - 1e-12)
+    # two discs side by side: rays from the centre meet the outlines twice, or not at all
+    d, df = _disc(16, 0.1)
+    two = np.vstack([d - [0.1, 0.0, 0.0], d + [0.1, 0.0, 0.0]]), np.vstack([df, df + len(d)])
+    assert registration._radial_placement(*two, np.eye(3), size, B) is None
 
 
 def test_round_trip_is_exact_for_a_similarity_and_large_for_a_fold():
@@ -213,19 +215,20 @@ def test_profile_placement_follows_the_cross_sections_without_folds():
     assert np.isclose(np.abs(x[:, 0]).max(), 0.15, atol=1e-3)  # the bar's ends
 
 
-def _annulus(sections=16, inner=0.125, outer=0.25):
-    a = np.linspace(0.0, 2.0 * np.pi, sections, endpoint=False)
-    ring = np.column_stack([np.cos(a), np.sin(a), np.zeros(sections)])
-    faces = []
-    for i in range(sections):
-        j = (i + 1) % sections
-        faces += [[i, j, sections + j], [i, sections + j, sections + i]]
-    return np.vstack([outer * ring, inner * ring]), np.array(faces)
+def test_flat_ring_registers_without_folds_over_its_outer_outline():
+    v, f = procedural.flat_ring()
+    r = registration.register(v, f, FAST).report
+    # it folded 97 triangles from its box (its outline is two loops, so it got no radial start)
+    assert r["start"] == "radial" and r["flat"] and r["inverted_triangles"] == 0 and not r["folded"], r
+    assert r["acap_roundtrip_max"] < 5e-3 and r["acap_roundtrip_mean"] < 5e-4, r
+    assert r["hausdorff"] < 0.18, r  # the spanned hole: its radius over the diagonal is 0.177
 
 
-def test_cli_register_warns_about_a_fold_and_reports_the_round_trip(tmp_path):
-    # a flat ring: not star-shaped from its centre, so it registers from its box and folds
-    v, f = _annulus()
+def test_cli_register_warns_about_a_fold_and_reports_the_round_trip(tmp_path, monkeypatch):
+    # a flat ring without the fold-free starts registers from its box and folds
+    plain = registration.Options
+    monkeypatch.setattr(registration, "Options", lambda **kw: plain(**kw, fold_free_restart=None))
+    v, f = procedural.flat_ring()
     part, out, report = tmp_path / "ring.obj", tmp_path / "reg.obj", tmp_path / "r.json"
     meshio.save_obj(part, v, f)
     result = CliRunner().invoke(main, ["register", str(part), "-o", str(out), "--report", str(report)])
