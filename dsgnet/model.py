@@ -207,22 +207,20 @@ class DSGNet(nn.Module):
         return cond, self.part_encoder(features, centers, scale_grad(cond, self.config.structure_grad_geometry),
                                        pooled=pooled)  # fmt: skip
 
-    def encode(self, batch, codes=None, features=None, centers=None, edges=None, part_geometry=None):
+    def encode(self, batch, codes=None, edges=None, part_geometry=None):
         """Root features ``(B, feat), (B, feat)`` (structure, geometry) of a batch's trees.
 
-        ``codes`` (N, n_labels + K), normalised vertex-major ``features`` (V, P, 9)
-        (:meth:`part_features`), ``centers`` (P, 3) and ``edges`` (E, 3) replace the
-        batch's own (the cycle re-encodes decoded shapes); ``part_geometry`` (P, feat),
-        the leaves' geometry features (the part codes' means), if already made.
+        ``codes`` (N, n_labels + K) and ``edges`` (E, 3) replace the batch's own, and
+        ``part_geometry`` (P, feat) the leaves' geometry features (the part codes' means)
+        made from its parts (the cycle re-encodes decoded shapes).
         """
         codes = self.label_codes(batch.label, batch.instance) if codes is None else codes
         edges = batch.edges if edges is None else edges
         if not self.config.edges:
             edges = edges[:0]
         if part_geometry is None:
-            features = self.part_features(batch) if features is None else features
-            centers = batch.centers if centers is None else centers
-            part_geometry = self.part_sampler.mu(self.encode_parts(batch, codes, features, centers)[1])
+            encoded = self.encode_parts(batch, codes, self.part_features(batch), batch.centers)[1]
+            part_geometry = self.part_sampler.mu(encoded)
         s_next = g_next = None
         for d in reversed(range(batch.depth)):
             lo, hi = batch.levels[d]
