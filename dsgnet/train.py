@@ -25,6 +25,7 @@ import json
 import math
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,8 +103,12 @@ class Run:
     log : callable              one line of text per message (rank 0 only)
     """
 
+    #: Read and collate the next step's shapes during a step (:meth:`step_inputs`).
+    prefetch = True
+
     def __init__(self, shards, out, options, config=None, resume=False, log=print):
         self.options, self.out = options, str(out)
+        self._pool = self._ahead = None
         self.rank, self.world = _dist_info()
         torch.use_deterministic_algorithms(True)  # sorted, not atomic, accumulation: repeatable runs
         self.log = log if self.rank == 0 else (lambda *_: None)
@@ -224,17 +229,36 @@ class Run:
         share = size // self.world
         return [self.data[i] for i in idx[self.rank * share : (self.rank + 1) * share]]
 
+    def step_inputs(self, step):
+        """A step's shapes and batches, ``(items, batch, pair)``; ``pair`` (the cycle's) is None
+        where the step does not cycle."""
+        o = self.options
+        items = self.local_items(step)
+        seed = [o.seed, step, self.rank]
+        batch = collate(items, o.vertex_parts // self.world, seed=seed, device=self.device)
+        cycling = self.config.cycle and len(items) > 1 and step >= max(o.part_vae_first, o.cycle_after)
+        pair = collate(pair_items(items), o.vertex_parts // self.world, seed=seed + [1], device=self.device) \
+            if cycling else None  # fmt: skip
+        return items, batch, pair
+
+    def _inputs(self, step):
+        """:meth:`step_inputs`, made in a background thread during the step before (reading
+        the shards on the first epoch and collating, 3% of a cycle step once cached, then
+        overlap the network's work), and the next step's started."""
+        ahead, self._ahead = self._ahead, None
+        inputs = ahead[1].result() if ahead is not None and ahead[0] == step else self.step_inputs(step)
+        if self.prefetch and step + 1 < self.options.steps:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dsgnet-inputs")
+            self._ahead = (step + 1, self._pool.submit(self.step_inputs, step + 1))
+        return inputs
+
     def train_step(self):
         """One optimiser step; returns the logged record (rank 0's view of the global batch)."""
         o, t0 = self.options, time.perf_counter()
         self.model.train()
-        items = self.local_items(self.step)
-        seed = [o.seed, self.step, self.rank]
-        batch = collate(items, o.vertex_parts // self.world, seed=seed, device=self.device)
+        items, batch, pair = self._inputs(self.step)
         parts_only = self.step < o.part_vae_first
-        cycling = self.config.cycle and len(items) > 1 and not parts_only and self.step >= o.cycle_after
-        pair = collate(pair_items(items), o.vertex_parts // self.world, seed=seed + [1], device=self.device) \
-            if cycling else None  # fmt: skip
         noise, part_noise = self.noise(items)
         out = self.model(batch, pair, noise=noise, part_noise=part_noise, parts_only=parts_only)
         if not torch.isfinite(out["loss"]):
@@ -294,6 +318,9 @@ class Run:
                     self.log(f"time limit reached after step {self.step}")
                     break
         finally:
+            if self._pool is not None:
+                self._pool.shutdown(cancel_futures=True)
+                self._pool, self._ahead = None, None
             if metrics:
                 metrics.close()
             if board:

@@ -50,6 +50,30 @@ def test_stopped_and_resumed_run_ends_like_an_uninterrupted_one(synchair_shards,
     assert os.path.exists(tmp_path / "b" / "loss.png")
 
 
+def test_inputs_made_ahead_in_a_thread_train_as_made_in_the_step(synchair_shards, tmp_path, monkeypatch):
+    import threading
+
+    made_in = []
+    step_inputs = Run.step_inputs
+
+    def recorded(self, step):
+        made_in.append((step, threading.current_thread().name.startswith("dsgnet-inputs")))
+        return step_inputs(self, step)
+
+    monkeypatch.setattr(Run, "step_inputs", recorded)
+    ahead = Run(synchair_shards, tmp_path / "a", Options(steps=3, **FAST), small(), log=lambda *_: None)
+    ahead.train()
+    assert made_in == [(0, False), (1, True), (2, True)] and ahead._pool is None
+    monkeypatch.setattr(Run, "prefetch", False)
+    made_in.clear()
+    plain = Run(synchair_shards, tmp_path / "b", Options(steps=3, **FAST), small(), log=lambda *_: None)
+    plain.train()
+    assert made_in == [(0, False), (1, False), (2, False)]
+    assert losses(tmp_path / "a") == losses(tmp_path / "b")
+    for (name, p), q in zip(ahead.model.state_dict().items(), plain.model.state_dict().values()):
+        assert torch.equal(p, q), name
+
+
 def test_loss_falls_on_a_tiny_set(synchair_shards, tmp_path):
     options = Options(steps=15, lr=3e-3, batch_size=2, eval_every=0, checkpoint_every=15, vertex_parts=4)
     run = Run(synchair_shards, tmp_path / "r", options, small(cycle=False), log=lambda *_: None)
