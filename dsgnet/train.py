@@ -242,9 +242,9 @@ class Run:
         return items, batch, pair
 
     def _inputs(self, step):
-        """:meth:`step_inputs`, made in a background thread during the step before (reading
-        the shards on the first epoch and collating, 3% of a cycle step once cached, then
-        overlap the network's work), and the next step's started."""
+        """:meth:`step_inputs`, made in a background thread during the step before (the
+        shards' reads on the first epoch, and collating, about 3% of a cycle step, overlap
+        the network's work), and the next step's started."""
         ahead, self._ahead = self._ahead, None
         inputs = ahead[1].result() if ahead is not None and ahead[0] == step else self.step_inputs(step)
         if self.prefetch and step + 1 < self.options.steps:
