@@ -695,20 +695,20 @@ def _fold_free_step(level, x, proposal, folded=None, rings=2, max_tries=6, retur
     before = _folded_faces(level, x) if folded is None else folded
     held = np.zeros(len(x), dtype=bool)
     y, at_y = proposal, _folded_faces(level, proposal)
-    for _ in range(max_tries):
-        new = at_y & ~before
-        if not new.any() and not held.all():
-            return (y, at_y) if return_folded else y
+    for attempt in range(max_tries + 1):
         if held.all():
             break  # every vertex held: nothing would move
+        new = at_y & ~before
+        if not new.any():
+            return (y, at_y) if return_folded else y
+        if attempt == max_tries:
+            break
         was = held.copy()
         held[level.faces[new].ravel()] = True
         for _ in range(rings):
             held |= (level.neighbors @ held.astype(np.float64)) > 0
         y = np.where(held[:, None], x, proposal)
         at_y = _folded_faces(level, y, _faces_near(level, held & ~was), at_y)  # only where y changed
-    if not (at_y & ~before).any() and not held.all():
-        return (y, at_y) if return_folded else y
     for t in STUCK_STEPS:  # the whole step shortened (from a fold-free x, a short enough one is)
         y = x + t * (proposal - x)
         at_y = _folded_faces(level, y)
@@ -1131,10 +1131,11 @@ def _start(samples, rotation, size, B, distance, ratio):
     if bent is None:
         return placed, "box"
     t = get_template().vertices
-    box_distance, box_uncovered = distance(placed(t)), distance.uncovered(placed(t))
-    if not distance(bent(t)) < ratio * box_distance:
+    box, curved = placed(t), bent(t)
+    box_distance, box_uncovered = distance(box), distance.uncovered(box)
+    if not distance(curved) < ratio * box_distance:
         return placed, "box"
-    if distance.uncovered(bent(t)) <= COVERAGE * box_uncovered:
+    if distance.uncovered(curved) <= COVERAGE * box_uncovered:
         return bent, "bent"
     best, name = placed, "box"
     limit = ratio * box_distance
