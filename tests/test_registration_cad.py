@@ -249,3 +249,12 @@ def test_preprocess_summary_flags_folded_parts_and_the_round_trip():
     s = _summary(outcomes, [], 1.0, 0.1)
     assert s["parts_folded"] == [{"shape_id": "a", "part": 1, "inverted_triangles": 7, "min_det": -0.2}]
     assert s["registration_roundtrip"] == {"mean": pytest.approx(1e-4), "max": 4e-3}
+
+
+def test_a_bent_part_registers_the_same_twice_in_one_process():
+    # the bent start's Fiedler vector came from ARPACK's random start vector, which advances
+    # from call to call: the second registration differed from the first by 1e-6
+    v, f = procedural.cad_leg(bend=0.3)
+    first, second = (registration.register(v, f, FAST) for _ in range(2))
+    assert first.report["start"] == "bent"
+    assert np.array_equal(first.vertices, second.vertices)
