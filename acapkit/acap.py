@@ -121,6 +121,78 @@ class ACAPReference:
         cross += np.einsum("ni,nj->nij", self._normal_rows(deformed), self.normal_rows)
         return cross @ self.moment_inv
 
+    def closed_gradients(self, deformed, T, reweights=2):
+        """``T`` corrected so that decoding it gives back ``deformed`` exactly, ``(n, 3, 3)``.
+
+        The one-ring fits of :meth:`deformation_gradients` are not the gradient field of
+        any mesh where a one-ring does not deform affinely (a crease through it): decode's
+        right-hand sides ``b(T)`` then differ from ``L deformed``, and the decoded mesh by
+        up to about an edge length. Here every gradient is changed relative to itself,
+        ``T_i <- (I + E_i) T_i``, by the least ``sum_i w_i |E_i|^2`` that makes
+        ``b(T) = L deformed`` (:meth:`_closing_correction`). Relative, so that thin parts'
+        small stretches are not overturned (a plain least-norm ``T + E`` turned 100
+        gradients of a registered L-bracket inside out, this 2). Where a correction still
+        turns a gradient inside out (``det(I + E_i) <= 0``), the weights of the vertices
+        near it grow tenfold and it is solved again, at most ``reweights`` times, and the
+        correction that turns the fewest is kept (the L-bracket: none after one
+        reweighting; SynChair's parts: 72 vertices a part with none, 57 with two, at 78
+        and 174 ms a part). The decode is exact either way; a turned gradient is a
+        vertex whose feature is a reflection, which the decode's edge averages need at
+        some creases. Where the system cannot be solved (a gradient of rank below 3),
+        ``T`` comes back unchanged: the round trip then shows what the fits carry.
+        """
+        weight = np.ones(len(self.vertices))
+        best, fewest = None, None
+        for _ in range(reweights + 1):
+            try:
+                E = self._closing_correction(deformed, T, weight)
+            except ValueError:  # the system is not positive definite (a gradient of rank < 3)
+                break
+            if not np.isfinite(E).all():
+                break
+            kept = _det((np.eye(3) + E).reshape(-1, 9).T)
+            turned = int((kept <= 0).sum())
+            if fewest is None or turned < fewest:
+                best, fewest = E, turned
+            if turned == 0:
+                break
+            weight[kept <= 0.2] *= 10.0
+        return T if best is None else T + best @ T
+
+    def _closing_correction(self, deformed, T, weight):
+        """The relative corrections ``E`` ``(n, 3, 3)`` of :meth:`closed_gradients`.
+
+        ``b_i[x] = sum_j sum_y d_y(i, j) T_j[x, y]``; with ``dT_j = E_j T_j`` the map of
+        ``E_j[x, z]`` to ``b_i[x]`` is ``M'[i, (z, j)] = sum_y d_y(i, j) T_j[z, y]``, the
+        same for every coordinate ``x``: per coordinate the least-norm solution of
+        ``M' e = L x - b(T)`` is ``e = W^-1 M'^T y`` with ``(M' W^-1 M'^T) y = L x - b(T)``,
+        a 2-ring sparse system, factorised once for the three coordinates (about 0.07 s
+        for the template). Vertex 0 is pinned: the residual sums to zero.
+        """
+        n = len(self.vertices)
+        rows, cols, d = self._rhs_pattern
+        values = np.einsum("ey,ezy->ze", d, T[cols]) / np.sqrt(weight[cols])
+        Mp = sp.csr_matrix((values.ravel(), (np.tile(rows, 3), (np.arange(3)[:, None] * n + cols).ravel())), (n, 3 * n))
+        residual = self.laplacian @ deformed - self.rhs(T[None])  # (n, 3)
+        y = np.zeros((n, 3))
+        y[1:] = _solve_spd((Mp @ Mp.T)[1:, 1:], residual[1:])
+        return (Mp.T @ y).reshape(3, n, 3).transpose(1, 2, 0) / np.sqrt(weight)[:, None, None]
+
+    @functools.cached_property
+    def _rhs_pattern(self):
+        """Entries of decode's right-hand side map: rows, columns and ``(e, 3)`` values
+        ``d_y(i, j)`` with ``b_i[x] = sum_j sum_y d_y(i, j) T_j[x, y]`` (the entries of
+        :attr:`rhs_blocks`' three blocks on one pattern)."""
+        n = len(self.vertices)
+        e = self.vertices[self.src] - self.vertices[self.dst]
+        d = 0.5 * np.concatenate([self.cot, self.cot])[:, None] * e
+        diagonal = np.stack([np.bincount(self.src, d[:, y], minlength=n) for y in range(3)], axis=1)
+        return (
+            np.concatenate([self.src, np.arange(n)]),
+            np.concatenate([self.dst, np.arange(n)]),
+            np.concatenate([d, diagonal]),
+        )
+
     # -- decode -------------------------------------------------------------------------
     @functools.cached_property
     def laplacian(self):
@@ -291,6 +363,23 @@ _FACTORED = weakref.WeakSet()
 def _free_factors():
     for ref in list(_FACTORED):
         ref.__dict__.pop("cholesky", None)
+
+
+def _solve_spd(A, b):
+    """Solve a sparse symmetric positive definite system ``A x = b`` (``b`` ``(n, c)``):
+    a supernodal Cholesky (cholespy) where installed, SuperLU otherwise."""
+    A = A.tocsr()
+    A.sort_indices()
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    try:
+        import cholespy
+    except ImportError:  # pragma: no cover - a hard dependency
+        return spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A").solve(b)
+    ip, ix = A.indptr.astype(np.int32), A.indices.astype(np.int32)
+    solver = cholespy.CholeskySolverD(A.shape[0], ip, ix, A.data.astype(np.float64), cholespy.MatrixType.CSR)
+    x = np.empty_like(b)
+    solver.solve(b, x)
+    return x
 
 
 def one_ring_operator(src, dst, d, n):
@@ -692,7 +781,7 @@ def _det(X):
 
 
 # -- public API ---------------------------------------------------------------------------
-def encode(reference_vertices, faces, deformed_vertices, consistency="global"):
+def encode(reference_vertices, faces, deformed_vertices, consistency="global", exact=False):
     """ACAP features of a deformed mesh relative to a reference with the same faces.
 
     Parameters
@@ -703,6 +792,11 @@ def encode(reference_vertices, faces, deformed_vertices, consistency="global"):
     consistency : {"global", "greedy", "none"}
       How rotation logs are chosen: :func:`consistent_log` (default),
       :func:`greedy_log` rooted at the smallest rotation, or principal logs.
+    exact : bool
+      False (default): the authors' one-ring fits, whose decode is off by up to about an
+      edge length at sharp creases (1.2e-2 of the diagonal on an L-shaped part). True:
+      those fits corrected so that :func:`decode` gives ``deformed_vertices`` back to
+      1e-12 (:meth:`ACAPReference.closed_gradients`); what the preprocess writes.
 
     Returns
     -------
@@ -717,7 +811,10 @@ def encode(reference_vertices, faces, deformed_vertices, consistency="global"):
     if not np.isfinite(deformed).all():
         bad = int((~np.isfinite(deformed).all(axis=1)).sum())
         raise InputError("deformed", f"{bad} vertices have NaN or infinite coordinates")
-    R, S = polar(ref.deformation_gradients(deformed))
+    T = ref.deformation_gradients(deformed)
+    if exact:
+        T = ref.closed_gradients(deformed, T)
+    R, S = polar(T)
     axis, theta = rotations.matrix_to_axis_angle(R)
     if consistency == "global":
         omega = consistent_log(axis, theta, ref.edges)
@@ -782,6 +879,25 @@ def decode(features, reference=None, center=None, chunk=4, check_finite=True):
         shift = centers[lo : lo + k].T - (mean @ p).reshape(3, k)  # a BLAS product, not a strided mean
         np.add(p.reshape(n, 3, k).transpose(2, 0, 1), shift.T[:, None, :], out=out[lo : lo + k])
     return out[0] if single else out
+
+
+def round_trip(features, vertices, reference=None):
+    """How far the decode of ``features`` lies from ``vertices``: per-vertex distances over
+    each mesh's bounding-box diagonal, decoded about the same centre.
+
+    Parameters
+    ----------
+    features : (n, 9) or (k, n, 9) float
+    vertices : (n, 3) or (k, n, 3) float   the meshes the features were encoded from
+
+    Returns
+    -------
+    errors : (n,) or (k, n) float
+    """
+    x = np.asarray(vertices, dtype=np.float64)
+    decoded = decode(features, reference=reference, center=x.mean(axis=-2))
+    diagonal = np.linalg.norm(np.ptp(x, axis=-2), axis=-1)
+    return np.linalg.norm(decoded - x, axis=-1) / np.asarray(diagonal)[..., None]
 
 
 def as_reference(reference=None):

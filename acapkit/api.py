@@ -85,6 +85,7 @@ def encode(
     reference: Reference = None,
     faces: ArrayLike | None = None,
     consistency: Literal["global", "greedy", "none"] = "global",
+    exact: bool = False,
 ) -> FloatArray:
     """ACAP features of a deformed mesh relative to a reference with the same triangles.
 
@@ -99,6 +100,10 @@ def encode(
       vertices are put back in the reference's order when its triangles are the
       reference's; otherwise an :class:`InputError`.
     consistency : "global", "greedy" or "none"   how rotation logs are chosen
+    exact : bool
+      False: the authors' one-ring fits (their released features; off by up to an edge
+      length at sharp creases). True: corrected so that :func:`decode` gives ``vertices``
+      back to 1e-12, as ``acapkit preprocess`` writes them.
 
     Returns
     -------
@@ -112,7 +117,7 @@ def encode(
             v = meshio.match_vertex_order(v, f, ref_faces)
             if v is None:
                 raise InputError("faces", "differ from the reference's (encode needs one topology)")
-    return _acap.encode(ref_vertices, ref_faces, v, consistency=consistency)
+    return _acap.encode(ref_vertices, ref_faces, v, consistency=consistency, exact=exact)
 
 
 def decode(features: ArrayLike, reference: Reference = None, center: ArrayLike | None = None) -> FloatArray:

@@ -932,19 +932,20 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
     }
 
 
-def acap_round_trip(registered):
+def acap_round_trip(registered, exact=False):
     """Per-vertex distance ``(5402,)`` between a registered template and the decode of its
     ACAP features (encode, then decode about the same centre), over the registered
     template's bounding-box diagonal.
 
-    Exact (1e-10) for similarity transforms; for a registration it measures how much of
-    the shape the features can carry back: about 1e-4 on smooth parts, and large where
-    a fold gives a vertex a reflected feature.
+    With the authors' one-ring fits (default): exact (1e-10) for similarity transforms;
+    for a registration it measures how much of the shape those features carry back:
+    about 1e-4 on smooth parts, about an edge length at a sharp crease, and large where
+    a fold gives a vertex a reflected feature. ``exact``: with the exact encoding, what
+    the preprocess writes (1e-13 unless its system cannot be solved).
     """
     t = get_template()
     x = np.asarray(registered, dtype=np.float64)
-    decoded = acap.decode(acap.encode(t.vertices, t.faces, x), reference=t, center=x.mean(axis=0))
-    return np.linalg.norm(decoded - x, axis=1) / float(np.linalg.norm(np.ptp(x, axis=0)))
+    return acap.round_trip(acap.encode(t.vertices, t.faces, x, exact=exact), x, reference=t)
 
 
 def count_inverted(registered, gradients=None):

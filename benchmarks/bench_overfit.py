@@ -1,7 +1,7 @@
 """Overfit: does DSG-Net decode each training shape to its own tree?
 
     python benchmarks/bench_overfit.py [--structures 0-3] [--steps 400] [--batch-size 12] \
-        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--out DIR]
+        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--acap-encoding exact] [--out DIR]
 
 Builds SynChair shards of four structures x four geometries (12 train shapes), trains
 ``--steps`` steps on them, and every ``--every`` steps decodes every training shape from
@@ -35,10 +35,11 @@ def parse_range(text):
     return list(range(int(lo), int(hi or lo) + 1))
 
 
-def build_shards(folder, structures, variations=4):
+def build_shards(folder, structures, variations=4, acap_encoding="exact"):
     shapes = os.path.join(folder, "shapes")
     synchair.generate(shapes, structures=structures, variations=variations, workers=2)
-    preprocess(shapes, os.path.join(folder, "shards"), Params(), workers=2, log=lambda *_: None)
+    params = Params(acap_encoding=acap_encoding)
+    preprocess(shapes, os.path.join(folder, "shards"), params, workers=2, log=lambda *_: None)
     return os.path.join(folder, "shards")
 
 
@@ -66,6 +67,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--structures", default="0-3", help="SynChair structures, e.g. 0-3 or 10-13")
     ap.add_argument("--shards", help="existing shards (default: build them)")
+    ap.add_argument("--acap-encoding", default="exact", choices=("exact", "reference"), help="of the shards built")
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--batch-size", type=int, default=12)
     ap.add_argument("--every", type=int, default=100)
@@ -78,7 +80,7 @@ def main():
     args = ap.parse_args()
     folder = args.out or tempfile.mkdtemp(prefix="bench_overfit_")
     os.makedirs(folder, exist_ok=True)
-    shards = args.shards or build_shards(folder, parse_range(args.structures))
+    shards = args.shards or build_shards(folder, parse_range(args.structures), acap_encoding=args.acap_encoding)
     run_dir = os.path.join(folder, "run_nocycle" if args.no_cycle else "run_cycle")
     options = Options(steps=0, batch_size=args.batch_size, lr=args.lr, seed=args.seed, eval_every=0,
                       checkpoint_every=args.every)

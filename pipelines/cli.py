@@ -11,7 +11,7 @@ from acapkit.errors import InputError
 from acapkit.shards import WriteError
 from pipelines import executors
 from pipelines.preprocess import SHARD_MB, find_shapes, preprocess
-from pipelines.stages import Params
+from pipelines.stages import ACAP_ENCODINGS, Params
 
 #: Exit status when an output cannot be written (sysexits' EX_IOERR); bad input exits 1.
 WRITE_FAILED = 74
@@ -32,8 +32,12 @@ WRITE_FAILED = 74
               "past this many MiB (at most 256 shapes per shard either way).")
 @click.option("--repair", is_flag=True, help="Clean and isotropically remesh each part before registering it "
               "(pymeshlab, GPL: pip install 'acapkit[remesh]'); about a second more per part.")
+@click.option("--acap-encoding", type=click.Choice(ACAP_ENCODINGS), default="exact", show_default=True,
+              help="exact: features that decode back to each registered part (to 1e-12); reference: the "
+              "authors' one-ring fits, as their released features (off by up to an edge length at sharp creases).")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
-def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, shard_mb, repair, quiet):
+def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, shard_mb, repair,
+                       acap_encoding, quiet):
     """Turn PartNet-format shape folders into HDF5 shards for training.
 
     INPUT_DIR holds one folder per shape (result_after_merging.json or result.json plus
@@ -63,9 +67,10 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     try:
         total = len(find_shapes(input_dir))
         bar = Progress(total, quiet, label="shapes")
+        params = Params(category=category, repair=repair, acap_encoding=acap_encoding)
         summary = preprocess(
-            input_dir, out_dir, Params(category=category, repair=repair), workers=workers, executor=executor,
-            scheduler=scheduler, progress=lambda outcome: bar.advance(),
+            input_dir, out_dir, params, workers=workers, executor=executor, scheduler=scheduler,
+            progress=lambda outcome: bar.advance(),
             log=None if quiet else (lambda line: bar.echo(line, err=True)), shard_mb=shard_mb, resume=resume,
         )  # fmt: skip
         bar.done()
@@ -100,8 +105,8 @@ def _print_summary(s, out_dir):
         p = s["registration_chamfer_percentiles"]
         rows.append(("chamfer / diag", f"p50 {p['p50']:.2e}  p90 {p['p90']:.2e}  max {p['p100']:.2e}"))
     rows.append(("inverted triangles", s["inverted_triangles"]))
-    if s.get("registration_roundtrip"):
-        rt = s["registration_roundtrip"]
+    if s.get("acap_roundtrip"):
+        rt = s["acap_roundtrip"]
         rows.append(("ACAP round trip / diag", f"mean {rt['mean']:.1e}  max {rt['max']:.1e}"))
     folded = s.get("parts_folded", [])
     rows.append(("parts that fold", ", ".join(f"{p['shape_id']}[{p['part']}]" for p in folded[:5])

@@ -243,11 +243,11 @@ def _record(cache_root, outcome, synchair_entry):
     )
 
 
-def _round_trip(registered):
-    """Mean and worst ACAP round trip (decode of the encoded registration, over the
-    diagonal) over the registered parts that report it."""
-    mean = [r["acap_roundtrip_mean"] for r in registered if r.get("acap_roundtrip_mean") is not None]
-    worst = [r["acap_roundtrip_max"] for r in registered if r.get("acap_roundtrip_max") is not None]
+def _round_trip(parts):
+    """Mean and worst ACAP round trip (the decode of the written features against the
+    registered part, over its diagonal) over the parts that report it."""
+    mean = [r["acap_roundtrip_mean"] for r in parts if r.get("acap_roundtrip_mean") is not None]
+    worst = [r["acap_roundtrip_max"] for r in parts if r.get("acap_roundtrip_max") is not None]
     return {"mean": float(np.mean(mean)), "max": float(np.max(worst))} if mean and worst else {}
 
 
@@ -274,7 +274,7 @@ def _summary(outcomes, rejections, wall, write_seconds):
             f"p{q}": float(np.percentile(chamfer, q)) for q in (50, 90, 99, 100)
         } if len(chamfer) else {},
         "inverted_triangles": int(sum(r.get("inverted_triangles") or 0 for o in outcomes for r in o["registration"])),
-        "registration_roundtrip": _round_trip(registered),
+        "acap_roundtrip": _round_trip([r for o in outcomes for r in o["registration"]]),
         "parts_folded": [
             {"shape_id": o["shape_id"], "part": k, "inverted_triangles": r.get("inverted_triangles"), "min_det": r.get("min_det")}
             for o in outcomes for k, r in enumerate(o["registration"]) if r.get("folded")

@@ -24,6 +24,7 @@ from pipelines.cache import StageCache, content_key, folder_key
 PIPELINE_VERSION = "3"
 
 STAGES = ("ingest", "validate", "register", "encode", "relations")
+ACAP_ENCODINGS = ("exact", "reference")
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,9 @@ class Params:
     relation_samples : int      surface samples per part for relation detection
     repair : bool               clean and remesh each leaf before registering it
                                 (:func:`acapkit.repair.repair`, the ``[remesh]`` extra)
+    acap_encoding : str         ``"exact"``: features that decode back to the registered
+                                part (:func:`acapkit.acap.encode` with ``exact=True``);
+                                ``"reference"``: the authors' one-ring fits
     """
 
     category: str = None
@@ -45,6 +49,11 @@ class Params:
     registration: dict = field(default_factory=dict)
     relation_samples: int = 2048
     repair: bool = False
+    acap_encoding: str = "exact"
+
+    def __post_init__(self):
+        if self.acap_encoding not in ACAP_ENCODINGS:
+            raise ValueError(f"acap_encoding must be one of {ACAP_ENCODINGS}, not {self.acap_encoding!r}")
 
     def to_json(self):
         return {"pipeline_version": PIPELINE_VERSION, **asdict(self)}
@@ -112,8 +121,9 @@ def _compute(folder, shape_id, key, params, cache_root, shapes):
     timings["register"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    template = get_template()
-    features = np.stack([acap.encode(template.vertices, template.faces, v) for v in registered])
+    features = encode_parts(registered, exact=params.acap_encoding == "exact")
+    for report, error in zip(reports, acap.round_trip(features, registered)):
+        report["acap_roundtrip_mean"], report["acap_roundtrip_max"] = float(error.mean()), float(error.max())
     timings["encode"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
@@ -147,6 +157,12 @@ def _compute(folder, shape_id, key, params, cache_root, shapes):
     }
     shapes.put(key, arrays, meta)
     return outcome
+
+
+def encode_parts(registered, exact=True):
+    """ACAP features ``(k, 5402, 9)`` of registered parts ``(k, 5402, 3)``."""
+    template = get_template()
+    return np.stack([acap.encode(template.vertices, template.faces, v, exact=exact) for v in registered])
 
 
 def register_leaf(mesh, params, cache, source="part"):

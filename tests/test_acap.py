@@ -71,6 +71,39 @@ def test_large_twist_decodes_within_5e3():
     assert decode_error(deformed, acap.encode(T.vertices, T.faces, deformed)) < 5e-3
 
 
+def kinked_sheet(angle=np.pi / 2):
+    """A thin sheet (the template squashed to 2 x 2 x 0.02) with its y > 0 half turned by
+    ``angle`` about the x axis: a sharp crease along a vertex row. ``(5402, 3)``."""
+    p = T.vertices * np.array([2.0, 2.0, 0.02])
+    top = p[:, 1] > 0
+    p[top] = p[top] @ Rotation.from_rotvec([angle, 0.0, 0.0]).as_matrix().T
+    return p
+
+
+def test_exact_encoding_decodes_a_sharp_crease_back():
+    sheet = kinked_sheet()
+    assert decode_error(sheet, acap.encode(T.vertices, T.faces, sheet)) > 5e-3  # the one-ring fits: 1.0e-2
+    exact = acap.encode(T.vertices, T.faces, sheet, exact=True)
+    assert decode_error(sheet, exact) < 1e-10
+    # no gradient is turned inside out by the correction (two were, before the reweighting)
+    fitted = T.acap.deformation_gradients(sheet)
+    closed = T.acap.closed_gradients(sheet, fitted)
+    assert (np.sign(np.linalg.det(closed)) == np.sign(np.linalg.det(fitted))).all()
+    assert (np.sign(np.linalg.det(T.acap.closed_gradients(sheet, fitted, reweights=0)))
+            != np.sign(np.linalg.det(fitted))).sum() == 2  # fmt: skip
+
+
+def test_exact_encoding_keeps_the_fits_where_they_are_a_gradient_field():
+    R = Rotation.from_rotvec([0.3, -1.2, 2.0]).as_matrix()
+    similar = 1.7 * T.vertices @ R.T
+    exact = acap.encode(T.vertices, T.faces, similar, exact=True)
+    assert np.abs(exact - acap.encode(T.vertices, T.faces, similar)).max() < 1e-9
+    bent = deform.bend(bar(), 1.2, axis=1, toward=0)  # decoded within 1e-3 from the fits
+    exact = acap.encode(T.vertices, T.faces, bent, exact=True)
+    assert decode_error(bent, exact) < 1e-10
+    assert np.abs(exact - acap.encode(T.vertices, T.faces, bent)).mean() < 5e-3  # 2.8e-3
+
+
 def test_reflection_keeps_a_rotation_and_decodes():
     # a mirror image: det T < 0 everywhere (its normals flip with the winding, so the
     # normal row makes T only close to the mirror matrix)

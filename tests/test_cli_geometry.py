@@ -42,6 +42,12 @@ def test_template_obb_encode_decode_chain(tmp_path):
     d, _ = meshio.load_mesh(decoded)
     assert np.linalg.norm(d - demo_part(), axis=1).max() < 2e-3 * np.linalg.norm(np.ptp(d, axis=0))
 
+    # --exact: the decode gives the part back to the OBJ's 9 digits
+    assert run("encode", part, "-o", feats, "--exact", "-q").exit_code == 0
+    assert run("decode", feats, "-o", decoded, "--center", *center).exit_code == 0
+    d, _ = meshio.load_mesh(decoded)
+    assert np.linalg.norm(d - demo_part(), axis=1).max() < 1e-7 * np.linalg.norm(np.ptp(d, axis=0))
+
 
 def test_obb_of_a_union_of_files(tmp_path):
     a, b = tmp_path / "a.obj", tmp_path / "b.obj"

@@ -89,13 +89,16 @@ def obb_command(meshes, as_json, min_relative_size, quiet):
               help="Where to write the (V, 9) float64 features (.npy).")
 @click.option("--consistency", type=click.Choice(["global", "greedy", "none"]), default="global",
               show_default=True, help="How rotation logs are chosen across vertices.")
+@click.option("--exact", is_flag=True, help="Correct the one-ring fits so that `acapkit decode` gives DEFORMED "
+              "back to 1e-12 (what `acapkit preprocess` writes; the fits alone are off by up to an edge length "
+              "at sharp creases). About 0.1-0.2 s more for the template.")
 @quiet_option
-def encode(deformed, reference, output, consistency, quiet):
+def encode(deformed, reference, output, consistency, exact, quiet):
     """Encode DEFORMED as ACAP features relative to a reference mesh.
 
     Writes (V, 9) float64: per vertex [K01 K02 K12 S00 S01 S02 S11 S12 S22], K = log R
     and S the stretch of the deformation gradient's polar decomposition. About 20 ms
-    for the template.
+    for the template; the authors' algorithm unless --exact.
     """
     try:
         ref_vertices, ref_faces = _load_reference(reference)
@@ -109,7 +112,7 @@ def encode(deformed, reference, output, consistency, quiet):
         _check_deformed(deformed, vertices)
         try:
             with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, in one line
-                features = acap.encode(ref_vertices, ref_faces, vertices, consistency=consistency)
+                features = acap.encode(ref_vertices, ref_faces, vertices, consistency=consistency, exact=exact)
         except np.linalg.LinAlgError:
             features = None
         if features is None or not np.isfinite(features).all():
