@@ -50,7 +50,7 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     Every shape's result is cached under a hash of its files and the parameters, so a run
     stopped at any moment restarts where it was, and an unchanged re-run rewrites
     byte-identical shards. About 1-2 s per registered part per core; template-topology
-    parts (SynChair) cost milliseconds.
+    parts (SynChair) about 0.2 s, nearly all of it the exact ACAP encoding.
 
     Exits 1 on bad input, 74 when an output cannot be written (a full disk): the work
     finished so far is kept, and the same command resumes from it.
