@@ -10,7 +10,9 @@ matrix of the rotation and ``S`` the symmetric stretch of the polar decompositio
   ``min sum_j w_ij |T e_ij - e'_ij|^2`` with ``w_ij = sqrt(sexp(c_ij))``, an extra row
   for the vertex normal (unit face normals averaged), an SVD polar
   decomposition with a reflection fix, and a rotation log made consistent across
-  neighbours (:func:`consistent_log`).
+  neighbours (:func:`consistent_log`). With ``exact=True`` the fits are corrected, by
+  the least change relative to themselves, so that the decode gives the mesh back
+  (:meth:`ACAPReference.closed_gradients`; ``acapkit preprocess --acap-encoding exact``).
 - :func:`decode` rebuilds positions from features: Rodrigues, ``T = R S``, and one
   cotangent-Laplacian solve whose factorisation depends only on the reference mesh and
   is cached (:class:`ACAPReference`).
@@ -796,7 +798,7 @@ def encode(reference_vertices, faces, deformed_vertices, consistency="global", e
       False (default): the authors' one-ring fits, whose decode is off by up to about an
       edge length at sharp creases (1.2e-2 of the diagonal on an L-shaped part). True:
       those fits corrected so that :func:`decode` gives ``deformed_vertices`` back to
-      1e-12 (:meth:`ACAPReference.closed_gradients`); what the preprocess writes.
+      1e-12 (:meth:`ACAPReference.closed_gradients`; ``preprocess --acap-encoding exact``).
 
     Returns
     -------

@@ -103,7 +103,7 @@ def encode(
     exact : bool
       False: the authors' one-ring fits (their released features; off by up to an edge
       length at sharp creases). True: corrected so that :func:`decode` gives ``vertices``
-      back to 1e-12, as ``acapkit preprocess`` writes them.
+      back to 1e-12, as ``acapkit preprocess --acap-encoding exact`` writes them.
 
     Returns
     -------

@@ -940,8 +940,8 @@ def acap_round_trip(registered, exact=False):
     With the authors' one-ring fits (default): exact (1e-10) for similarity transforms;
     for a registration it measures how much of the shape those features carry back:
     about 1e-4 on smooth parts, about an edge length at a sharp crease, and large where
-    a fold gives a vertex a reflected feature. ``exact``: with the exact encoding, what
-    the preprocess writes (1e-13 unless its system cannot be solved).
+    a fold gives a vertex a reflected feature. ``exact``: with the exact encoding
+    (``preprocess --acap-encoding exact``; 1e-13 unless its system cannot be solved).
     """
     t = get_template()
     x = np.asarray(registered, dtype=np.float64)

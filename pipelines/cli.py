@@ -32,9 +32,11 @@ WRITE_FAILED = 74
               "past this many MiB (at most 256 shapes per shard either way).")
 @click.option("--repair", is_flag=True, help="Clean and isotropically remesh each part before registering it "
               "(pymeshlab, GPL: pip install 'acapkit[remesh]'); about a second more per part.")
-@click.option("--acap-encoding", type=click.Choice(ACAP_ENCODINGS), default="exact", show_default=True,
-              help="exact: features that decode back to each registered part (to 1e-12); reference: the "
-              "authors' one-ring fits, as their released features (off by up to an edge length at sharp creases).")
+@click.option("--acap-encoding", type=click.Choice(ACAP_ENCODINGS), default="reference", show_default=True,
+              help="reference: the authors' one-ring fits, as their released features (off by up to an edge "
+              "length at sharp creases); exact: corrected to decode back to each registered part (to 1e-12), "
+              "which models fit closer on their training shapes but generalised worse in one SynChair run "
+              "(docs/benchmarks.md); about 0.2 s more per part.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, shard_mb, repair,
                        acap_encoding, quiet):
@@ -50,7 +52,7 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     Every shape's result is cached under a hash of its files and the parameters, so a run
     stopped at any moment restarts where it was, and an unchanged re-run rewrites
     byte-identical shards. About 1-2 s per registered part per core; template-topology
-    parts (SynChair) about 0.2 s, nearly all of it the exact ACAP encoding.
+    parts (SynChair) cost milliseconds (about 0.2 s with --acap-encoding exact).
 
     Exits 1 on bad input, 74 when an output cannot be written (a full disk): the work
     finished so far is kept, and the same command resumes from it.

@@ -39,9 +39,9 @@ class Params:
     relation_samples : int      surface samples per part for relation detection
     repair : bool               clean and remesh each leaf before registering it
                                 (:func:`acapkit.repair.repair`, the ``[remesh]`` extra)
-    acap_encoding : str         ``"exact"``: features that decode back to the registered
-                                part (:func:`acapkit.acap.encode` with ``exact=True``);
-                                ``"reference"``: the authors' one-ring fits
+    acap_encoding : str         ``"reference"``: the authors' one-ring fits; ``"exact"``:
+                                features that decode back to the registered part
+                                (:func:`acapkit.acap.encode` with ``exact=True``)
     """
 
     category: str = None
@@ -49,7 +49,7 @@ class Params:
     registration: dict = field(default_factory=dict)
     relation_samples: int = 2048
     repair: bool = False
-    acap_encoding: str = "exact"
+    acap_encoding: str = "reference"
 
     def __post_init__(self):
         if self.acap_encoding not in ACAP_ENCODINGS:

@@ -157,17 +157,12 @@ def _run_gloo(shards, out, config, steps=3):
     return got
 
 
-def test_two_gloo_processes_train_like_one(synchair_reference_shards, tmp_path):
-    """Each process takes half of every batch; averaged gradients give the single-process run.
-
-    On the authors' features: the exact encoding's reach 100 standard deviations beside
-    creases, where float32 rounding of the two runs' differently ordered gradient sums
-    flips the sign of about 2% of Adam's updates (losses still equal to 1e-5), which
-    would hide the averaging this test is about."""
-    params = _run_gloo(synchair_reference_shards, str(tmp_path / "ddp"), _ddp_config())[0][0]
+def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
+    """Each process takes half of every batch; averaged gradients give the single-process run."""
+    params = _run_gloo(synchair_shards, str(tmp_path / "ddp"), _ddp_config())[0][0]
     torch.set_num_threads(1)
     options = Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000)
-    single = Run(synchair_reference_shards, tmp_path / "one", options, _ddp_config(), log=lambda *_: None)
+    single = Run(synchair_shards, tmp_path / "one", options, _ddp_config(), log=lambda *_: None)
     single.train()
     np.testing.assert_allclose(losses(tmp_path / "ddp"), losses(tmp_path / "one"), rtol=1e-5)
     compared, off = 0, 0

@@ -15,7 +15,7 @@ from acapkit.template import get_template
 from pipelines import cli as preprocess_cli
 from pipelines import preprocess as pp
 from pipelines.cli import WRITE_FAILED
-from pipelines.stages import Params, process_shape
+from pipelines.stages import Params, load_record, process_shape
 
 T = get_template()
 FAST = Params(registration={"report_samples": 2000, "samples": 8000}, relation_samples=512)
@@ -75,23 +75,26 @@ def test_preprocess_writes_shards_and_reports_rejections(run):
     rec = ds.get("chair_a")
     assert rec.features.shape == (6, 5402, 9) and len(rec.labels) == 6
     assert "chair/chair_base/regular_leg_base/leg" in rec.labels
-    # template-topology parts were taken as registered; their exact features decode back
-    # (from float32, the shards' precision)
+    # template-topology parts were taken as registered: decode gives them back
     decoded = acap.decode(rec.features.astype(np.float64), center=rec.centers)
-    assert np.abs(decoded - rec.vertices).max() < 1e-6
-    assert summary["acap_roundtrip"]["max"] < 1e-9
+    assert np.abs(decoded - rec.vertices).max() < 3e-3  # ACAP of boxes scaled unevenly: not exact
+    # the summary's round trip is of the written features, every part's (the registered
+    # seat's sharp box edges: 2.7e-2 of its diagonal)
+    assert summary["acap_roundtrip"]["max"] > 1e-2
     # relations were detected: the four legs are symmetric, the base touches the seat
     base = rec.tree["children"][2]["children"][0]
     assert {e["type"] for e in base["edges"]} >= {"REF_SYM"}
 
 
-def test_the_authors_encoding_is_an_option_and_its_round_trip_is_reported(dataset, tmp_path):
-    params = dataclasses.replace(FAST, acap_encoding="reference")
+def test_the_exact_encoding_writes_features_that_decode_back(dataset, tmp_path):
+    params = dataclasses.replace(FAST, acap_encoding="exact")
     outcome = process_shape(str(dataset / "chair_b"), params, str(tmp_path / "cache"))
     trips = [r["acap_roundtrip_max"] for r in outcome["registration"]]
-    # the one-ring fits of bent, unevenly scaled boxes are not exact, and the registered
-    # seat's sharp box edges are off by 2.7e-2 of its diagonal (the exact encoding: 1e-13)
-    assert outcome["status"] == "ok" and min(trips) > 1e-4 and max(trips) > 1e-2, trips
+    # the authors' fits: bent, unevenly scaled boxes 4e-4 to 6e-4, the registered seat 2.7e-2
+    assert outcome["status"] == "ok" and max(trips) < 1e-9, trips
+    arrays, _ = load_record(str(tmp_path / "cache"), outcome["key"])
+    decoded = acap.decode(arrays["features"], center=arrays["centers"])
+    assert np.abs(decoded - arrays["vertices"]).max() < 1e-9
     with pytest.raises(ValueError, match="acap_encoding"):
         Params(acap_encoding="smooth")
 

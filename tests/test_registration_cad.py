@@ -30,7 +30,7 @@ def test_sharp_l_parts_register_without_folds_into_their_corners(name, chamfer):
     r = result.report
     assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and not r["folded"], r
     # the authors' fits carry the sharp corner back only to about 1.2e-2 of the diagonal;
-    # the exact encoding the preprocess writes gives it back whole
+    # the exact encoding (preprocess --acap-encoding exact) gives it back whole
     assert r["acap_roundtrip_max"] > 5e-3 and registration.acap_round_trip(result.vertices, exact=True).max() < 1e-9
     # through the fold-free restart from the bent start (the coarse-to-fine fit folds here,
     # and so does its untangled start on the template: no refit from there)

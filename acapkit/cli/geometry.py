@@ -90,8 +90,8 @@ def obb_command(meshes, as_json, min_relative_size, quiet):
 @click.option("--consistency", type=click.Choice(["global", "greedy", "none"]), default="global",
               show_default=True, help="How rotation logs are chosen across vertices.")
 @click.option("--exact", is_flag=True, help="Correct the one-ring fits so that `acapkit decode` gives DEFORMED "
-              "back to 1e-12 (what `acapkit preprocess` writes; the fits alone are off by up to an edge length "
-              "at sharp creases). About 0.1-0.2 s more for the template.")
+              "back to 1e-12 (`acapkit preprocess --acap-encoding exact`; the fits alone are off by up to an edge "
+              "length at sharp creases). About 0.1-0.2 s more for the template.")
 @quiet_option
 def encode(deformed, reference, output, consistency, exact, quiet):
     """Encode DEFORMED as ACAP features relative to a reference mesh.

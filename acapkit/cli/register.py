@@ -33,7 +33,7 @@ def register(meshes, output, report_path, seed, repair, quiet):
     the part's bounding-box diagonal, inverted triangles, the smallest
     deformation-gradient determinant and the ACAP round trip (decode of the encoded
     result against it, over the diagonal) with the authors' one-ring fits (about an edge
-    length at a sharp crease) and with the exact encoding `acapkit preprocess` writes;
+    length at a sharp crease) and with the exact encoding (`preprocess --acap-encoding exact`);
     a folded result gets a warning, and ``"folded": true`` in the report.
     """
     source = ", ".join(meshes)
@@ -47,7 +47,7 @@ def register(meshes, output, report_path, seed, repair, quiet):
     except AcapkitError as exc:
         raise click.ClickException(str(exc)) from None
     template_faces = get_template().faces
-    exact_trip = registration.acap_round_trip(result.vertices, exact=True)  # what the preprocess writes
+    exact_trip = registration.acap_round_trip(result.vertices, exact=True)  # preprocess --acap-encoding exact
     exact = {"acap_exact_roundtrip_mean": float(exact_trip.mean()), "acap_exact_roundtrip_max": float(exact_trip.max())}
     try:
         meshio.save_obj(output, result.vertices, template_faces)
