@@ -183,8 +183,9 @@ class ACAPReference:
     @functools.cached_property
     def _rhs_pattern(self):
         """Entries of decode's right-hand side map: rows, columns and ``(e, 3)`` values
-        ``d_y(i, j)`` with ``b_i[x] = sum_j sum_y d_y(i, j) T_j[x, y]`` (the entries of
-        :attr:`rhs_blocks`' three blocks on one pattern)."""
+        ``d_y(i, j)`` with ``b_i[x] = sum_j sum_y d_y(i, j) T_j[x, y]``: ``D_y[i, j] =
+        c_ij/2 (p_i - p_j)_y`` on the directed edges, their row sums on the diagonal
+        (:attr:`rhs_blocks`' three blocks on one pattern)."""
         n = len(self.vertices)
         e = self.vertices[self.src] - self.vertices[self.dst]
         d = 0.5 * np.concatenate([self.cot, self.cot])[:, None] * e
@@ -220,13 +221,8 @@ class ACAPReference:
         dropped: 24k entries for the template against 340k.
         """
         n = len(self.vertices)
-        e = self.vertices[self.src] - self.vertices[self.dst]
-        d = 0.5 * np.concatenate([self.cot, self.cot])[:, None] * e
-        blocks = []
-        for y in range(3):
-            D = sp.csr_matrix((d[:, y], (self.src, self.dst)), shape=(n, n))
-            blocks.append(D + sp.diags(np.bincount(self.src, d[:, y], minlength=n)))
-        M = sp.hstack(blocks).tocsr()
+        rows, cols, d = self._rhs_pattern
+        M = sp.hstack([sp.csr_matrix((d[:, y], (rows, cols)), shape=(n, n)) for y in range(3)]).tocsr()
         M.eliminate_zeros()
         M.sort_indices()
         return M
@@ -275,13 +271,10 @@ class ACAPReference:
         except ImportError:  # pragma: no cover - a hard dependency, but decode works without it
             return None
         self._check_connected()
-        A = self.laplacian[1:, 1:].tocsr()
-        A.sort_indices()
-        ip, ix = A.indptr.astype(np.int32), A.indices.astype(np.int32)
         if not _FACTORED:
             atexit.register(_free_factors)
         _FACTORED.add(self)
-        return cholespy.CholeskySolverD(A.shape[0], ip, ix, A.data.astype(np.float64), cholespy.MatrixType.CSR)
+        return _cholespy_factor(cholespy, self.laplacian[1:, 1:])
 
     def _check_connected(self):
         n_components, _ = sp.csgraph.connected_components(self.laplacian != 0, directed=False)
@@ -367,20 +360,24 @@ def _free_factors():
         ref.__dict__.pop("cholesky", None)
 
 
+def _cholespy_factor(cholespy, A):
+    """cholespy's supernodal Cholesky factor of a sparse symmetric positive definite ``A``."""
+    A = A.tocsr()
+    A.sort_indices()
+    ip, ix = A.indptr.astype(np.int32), A.indices.astype(np.int32)
+    return cholespy.CholeskySolverD(A.shape[0], ip, ix, A.data.astype(np.float64), cholespy.MatrixType.CSR)
+
+
 def _solve_spd(A, b):
     """Solve a sparse symmetric positive definite system ``A x = b`` (``b`` ``(n, c)``):
     a supernodal Cholesky (cholespy) where installed, SuperLU otherwise."""
-    A = A.tocsr()
-    A.sort_indices()
     b = np.ascontiguousarray(b, dtype=np.float64)
     try:
         import cholespy
     except ImportError:  # pragma: no cover - a hard dependency
         return spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A").solve(b)
-    ip, ix = A.indptr.astype(np.int32), A.indices.astype(np.int32)
-    solver = cholespy.CholeskySolverD(A.shape[0], ip, ix, A.data.astype(np.float64), cholespy.MatrixType.CSR)
     x = np.empty_like(b)
-    solver.solve(b, x)
+    _cholespy_factor(cholespy, A).solve(b, x)
     return x
 
 

@@ -1234,14 +1234,15 @@ def _bent_placement(samples, rotation, size, points=1500, sections=16, k=8):
     degree = sp.diags(np.asarray(W.sum(axis=1)).ravel()).tocsc()
     a = int(np.argmax(size))
     axis = rotation[:, a]
+    ramp = P @ axis  # each sample's position along the box's long axis
     try:  # generalised Fiedler vector: L f = lambda D f, second smallest; ARPACK's own start
         # vector is random and advances from call to call, so the same part registered twice
         # in one process differed by 1e-6 (the ramp along the box's long axis is fixed)
-        values, vectors = spla.eigsh((degree - W).tocsc(), k=2, M=degree, sigma=-1e-6, which="LM", v0=P @ axis)
+        values, vectors = spla.eigsh((degree - W).tocsc(), k=2, M=degree, sigma=-1e-6, which="LM", v0=ramp)
     except (spla.ArpackError, RuntimeError):
         return None
     fiedler = vectors[:, np.argsort(values)[1]]
-    if (P @ axis) @ (fiedler - fiedler.mean()) < 0:
+    if ramp @ (fiedler - fiedler.mean()) < 0:
         fiedler = -fiedler  # the curve runs from the box's -axis end to its +axis end
     section = np.empty(m, dtype=np.int64)
     section[np.argsort(fiedler, kind="stable")] = np.arange(m) * sections // m

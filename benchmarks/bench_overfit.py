@@ -27,7 +27,7 @@ from dsgnet.model import Config
 from dsgnet.runs import load_run
 from dsgnet.train import Options, Run
 from pipelines.preprocess import preprocess
-from pipelines.stages import Params
+from pipelines.stages import ACAP_ENCODINGS, Params
 
 
 def parse_range(text):
@@ -67,7 +67,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--structures", default="0-3", help="SynChair structures, e.g. 0-3 or 10-13")
     ap.add_argument("--shards", help="existing shards (default: build them)")
-    ap.add_argument("--acap-encoding", default="reference", choices=("reference", "exact"), help="of the shards built")
+    ap.add_argument("--acap-encoding", default="reference", choices=ACAP_ENCODINGS, help="of the shards built")
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--batch-size", type=int, default=12)
     ap.add_argument("--every", type=int, default=100)
