@@ -24,6 +24,7 @@ import torch
 
 from acapkit import acap
 from acapkit.acap import as_reference
+from dsgnet.csr import csr_matmul
 
 #: Channels of the stretch entries ``S[x, y]``, row-major (S is symmetric).
 _STRETCH = [3, 4, 5, 4, 6, 7, 5, 7, 8]
@@ -47,9 +48,10 @@ class _PinnedSolve(torch.autograd.Function):
 class SparseOperator:
     """A fixed sparse matrix ``A`` ``(n_out, n_in)`` as a differentiable map ``(n_in, k) -> (n_out, k)``.
 
-    On the CPU the products run in scipy (its CSR kernel is 2-3x faster than torch's
-    there, and it shares the tensors' memory); elsewhere as torch CSR tensors on the
-    device. Either way the transpose for the backward pass is built once, per device
+    On the CPU the products run in :func:`dsgnet.csr.csr_matmul` (numba's compiled
+    kernel, bit-identical to scipy's and 2.5-4x faster; scipy without numba: either is
+    faster than torch's CSR product there, and shares the tensors' memory); elsewhere as
+    torch CSR tensors on the device. Either way the transpose for the backward pass is built once, per device
     and dtype, not per call.
     """
 
@@ -81,8 +83,7 @@ class SparseOperator:
 def _sparse_product(A, x):
     if x.device.type != "cpu":
         return A @ x
-    y = A @ np.ascontiguousarray(x.detach().numpy())
-    return torch.from_numpy(y)
+    return torch.from_numpy(csr_matmul(A, np.ascontiguousarray(x.detach().numpy())))
 
 
 class _SparseApply(torch.autograd.Function):
