@@ -1,7 +1,7 @@
 """Overfit: does DSG-Net decode each training shape to its own tree?
 
     python benchmarks/bench_overfit.py [--structures 0-3] [--steps 400] [--batch-size 12] \
-        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--acap-encoding reference] [--out DIR]
+        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--acap-encoding reference] [--precision auto] [--out DIR]
 
 Builds SynChair shards of four structures x four geometries (12 train shapes), trains
 ``--steps`` steps on them, and every ``--every`` steps decodes every training shape from
@@ -25,7 +25,7 @@ from acapkit import synchair
 from dsgnet.evaluate import evaluate_mix, evaluate_reconstruction
 from dsgnet.model import Config
 from dsgnet.runs import load_run
-from dsgnet.train import Options, Run
+from dsgnet.train import PRECISIONS, Options, Run, resolve_precision
 from pipelines.preprocess import preprocess
 from pipelines.stages import ACAP_ENCODINGS, Params
 
@@ -74,6 +74,7 @@ def main():
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-cycle", action="store_true")
+    ap.add_argument("--precision", default="auto", choices=PRECISIONS, help="of training (Options.precision)")
     ap.add_argument("--out", help="folder for the shards and the run (default: a temporary one)")
     ap.add_argument("--weight", action="append", default=[], metavar="TERM=W", help="override a loss weight")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a Config field")
@@ -83,7 +84,7 @@ def main():
     shards = args.shards or build_shards(folder, parse_range(args.structures), acap_encoding=args.acap_encoding)
     run_dir = os.path.join(folder, "run_nocycle" if args.no_cycle else "run_cycle")
     options = Options(steps=0, batch_size=args.batch_size, lr=args.lr, seed=args.seed, eval_every=0,
-                      checkpoint_every=args.every)
+                      checkpoint_every=args.every, precision=args.precision)
     config = Config(cycle=not args.no_cycle)
     for item in args.weight:
         name, _, value = item.partition("=")
@@ -91,7 +92,8 @@ def main():
     for item in args.set:
         name, _, value = item.partition("=")
         setattr(config, name, type(getattr(config, name))(float(value)))
-    print(f"shards {shards}; run {run_dir}; cycle {'off' if args.no_cycle else 'on'}")
+    print(f"shards {shards}; run {run_dir}; cycle {'off' if args.no_cycle else 'on'}; "
+          f"precision {resolve_precision(args.precision, 'cpu')}")
     print(f"{'step':>5} {'s':>6} {'loss':>9} {'HIS=0':>6} {'HIS':>6} {'CD x1e-3':>9} {'mix HIS=0':>9} "
           f"{'mix CD':>7}  parts per shape")  # fmt: skip
     t0, resume = time.perf_counter(), False

@@ -7,14 +7,18 @@ network size: shapes/s of the batched path with and without the cycle, of the pe
 recursion (the authors' way; no cycle, which it does not implement), their ratio, and
 the process's peak memory, and the floating-point work of a step (torch's flop counter:
 matrix products, forward and backward) with the rate it ran at, against the rate of the
-network's largest layer alone. The batched rows run twice: first with glibc's default
-allocation (large blocks unmapped when freed, so each step faults in fresh pages), then
-with ``dsgnet.memory.retain_freed_memory`` as training uses it. Without --shards it
+network's largest layer alone. The batched rows run four times, each adding one change:
+glibc's default allocation (large blocks unmapped when freed, so each step faults in
+fresh pages) and scipy's sparse products; ``dsgnet.memory.retain_freed_memory`` as training
+uses it; the sparse products in ``dsgnet.csr``'s compiled kernel (numba); the widest
+layers in bfloat16 (``dsgnet.modules.WideLinear``) where the CPU has bfloat16 arithmetic,
+as ``dsgnet train`` runs by default there. Without --shards it
 first builds shards of 48 SynChair shapes (every 9th structure, 8 geometries) in a
 temporary folder (a few minutes).
 """
 
 import argparse
+import contextlib
 import os
 import resource
 import tempfile
@@ -24,10 +28,10 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from acapkit import synchair
-from dsgnet import memory, reference
+from dsgnet import csr, memory, reference
 from dsgnet.data import TreeDataset, collate
 from dsgnet.model import Config, DSGNet
-from dsgnet.train import batch_indices, pair_items
+from dsgnet.train import batch_indices, pair_items, resolve_precision
 from pipelines.preprocess import preprocess
 from pipelines.stages import Params
 
@@ -39,8 +43,15 @@ def build_shards(folder):
 
 
 def time_steps(step, steps):
-    """Seconds a step, and page faults and kernel seconds a step, after a warm-up step."""
-    step(0)  # warm-up: caches, factorisations, allocator
+    """Seconds a step, and page faults and kernel seconds a step, of steps ``1..steps``
+    after a warm-up pass over the same steps.
+
+    The warm-up fills caches and compiles, and grows the heap to the largest of these
+    batches, as the first hundred steps of a run do: untimed, a step whose batch is the
+    largest so far faults in fresh pages (half a second on a cycle step).
+    """
+    for s in range(1, steps + 1):
+        step(s)
     r, t = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     for s in range(1, steps + 1):
         step(s)
@@ -72,7 +83,7 @@ def main():
         def step(s):
             items = items_of(s)
             noise = torch.randn(len(items), 2, model.config.latent)
-            pair = collate(pair_items(items), 16, seed=s) if cycle else None
+            pair = collate(pair_items(items), 16, seed=s, features=False) if cycle else None
             out = model(collate(items, 16, seed=s), pair, noise=noise)
             opt.zero_grad()
             out["loss"].backward()
@@ -88,14 +99,18 @@ def main():
 
     print(f"{len(data)} training shapes, {parts:.1f} parts per shape, batch {B}, {n_params / 1e6:.1f}M parameters, "
           f"{torch.get_num_threads()} threads")  # fmt: skip
-    settings = ["glibc default", "retained"]
+    # each row adds one change to the one before; the last is how `dsgnet train` runs here
+    low = resolve_precision("auto", "cpu") == "bfloat16"
+    settings = ["glibc default", "retained", "compiled sparse", "bfloat16" if low else "no bfloat16"]
     rows = {}
-    for name in settings:
+    for k, name in enumerate(settings):
         if name == "retained":
             memory.retain_freed_memory()  # cannot be undone: the glibc rows come first
-        for cycle in (False, True):
-            model.config.cycle = cycle
-            rows[name, cycle] = time_steps(batched(cycle), args.steps)
+        model.set_low_precision(k == 3 and low)
+        with csr.scipy_only() if k < 2 else contextlib.nullcontext():
+            for cycle in (False, True):
+                model.config.cycle = cycle
+                rows[name, cycle] = time_steps(batched(cycle), args.steps)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
         print(f"peak memory (process RSS) after the rows '{name}': {peak:.2f} GB")
     flops = {}
@@ -109,32 +124,37 @@ def main():
     model.config.cycle = False
     t_ref = time_steps(per_shape, args.reference_steps)[0]
     t_plain_novertex = time_steps(lambda s: _novertex_step(model, opt, items_of(s)), args.steps)[0]
-    header = f"{'path':<34}{'allocation':>15}{'s/step':>8}{'shapes/s':>10}{'faults/step':>13}{'kernel s':>10}"
+    header = f"{'path':<34}{'setting':>16}{'s/step':>8}{'shapes/s':>10}{'faults/step':>13}{'kernel s':>10}"
     print(header + f"{'GFLOP/s':>9}")
     for cycle in (True, False):
         for name in settings:
             t, faults, kernel = rows[name, cycle]
             path = "batched, cycle on (the default)" if cycle else "batched, no cycle"
-            print(f"{path:<34}{name:>15}{t:>8.2f}{B / t:>10.1f}{faults:>13.0f}{kernel:>10.2f}{flops[cycle] / t:>9.1f}")
+            print(f"{path:<34}{name:>16}{t:>8.2f}{B / t:>10.1f}{faults:>13.0f}{kernel:>10.2f}{flops[cycle] / t:>9.1f}")
     for cycle in (True, False):
         t = [rows[name, cycle][0] for name in settings]
-        print(f"cycle {'on ' if cycle else 'off'}: retained vs glibc default {t[0] / t[1]:.2f}x faster; "
+        print(f"cycle {'on ' if cycle else 'off'}: retained vs glibc default {t[0] / t[1]:.2f}x faster, compiled "
+              f"sparse products vs scipy's {t[1] / t[2]:.2f}x (numba: {csr.compiled()}), {settings[3]} vs float32 "
+              f"{t[2] / t[3]:.2f}x; all {t[0] / t[3]:.2f}x; "
               f"{flops[cycle]:.1f} GFLOP a step (matrix products, forward and backward)")  # fmt: skip
     floors = [f"{flops[c] / gemm:.2f} s ({B * gemm / flops[c]:.1f} shapes/s) with the cycle {'on' if c else 'off'}"
               for c in (True, False)]  # fmt: skip
     print(f"matrix-product rate of the network's largest layer ({model.part_decoder.flat}, {int(parts * B)} rows, "
           f"forward and both backward products): {gemm:.1f} GFLOP/s; at that rate a step would take "
           + ", ".join(floors))  # fmt: skip
+    if low:
+        rate = gemm_rate(int(parts * B), model.part_decoder.flat, dtype=torch.bfloat16)
+        print(f"the same three products in bfloat16: {rate:.1f} GFLOP/s")
     t = t_plain_novertex
-    print(f"{'batched, no cycle, no vertex loss':<34}{settings[-1]:>15}{t:>8.2f}{B / t:>10.1f}")
-    print(f"{'per shape (reference), no cycle':<34}{settings[-1]:>15}{t_ref:>8.2f}{B / t_ref:>10.1f}")
+    print(f"{'batched, no cycle, no vertex loss':<34}{settings[-1]:>16}{t:>8.2f}{B / t:>10.1f}")
+    print(f"{'per shape (reference), no cycle':<34}{settings[-1]:>16}{t_ref:>8.2f}{B / t_ref:>10.1f}")
     print(f"batched vs per shape, both without cycle and vertex loss: {t_ref / t_plain_novertex:.1f}x faster")
 
 
-def gemm_rate(rows, layer, repeats=5):
+def gemm_rate(rows, layer, repeats=5, dtype=torch.float32):
     """GFLOP/s of ``layer``'s three products (forward, input and weight gradients) on ``rows`` rows."""
-    x = torch.randn(rows, layer.in_features)
-    w = layer.weight.detach()
+    x = torch.randn(rows, layer.in_features, dtype=dtype)
+    w = layer.weight.detach().to(dtype)
     y = x @ w.t()
     products = (lambda: x @ w.t(), lambda: y @ w, lambda: y.t() @ x)
     for p in products:

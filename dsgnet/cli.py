@@ -91,10 +91,14 @@ def info(device, quiet):
               help="Stop (with a checkpoint) after this many minutes of the process's CPU time, all threads "
                    "together (a fair budget when runs share a machine); 0: no limit.")
 @click.option("--threads", default=0, help="Torch CPU threads (0: torch's default, all cores).")
+@click.option("--precision", default="auto", show_default=True, type=click.Choice(["auto", "float32", "bfloat16"]),
+              help="Products of the part VAE's widest layers while training: bfloat16 (mixed precision, "
+                   "float32 weights) or float32; auto: bfloat16 on CPUs with bfloat16 arithmetic "
+                   "(AVX-512 BF16, AMX), float32 elsewhere. Evaluation is always float32.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress and no summary.")
 def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, seed, device, resume, no_cycle, no_edges,
           cycle_after, part_vae_first, vertex_parts, checkpoint_every, eval_every, time_limit, cpu_time_limit, threads,
-          quiet):
+          precision, quiet):
     """Train DSG-Net on the train split of SHARDS (from `acapkit preprocess`).
 
     Writes into OUT a checkpoint (every --checkpoint-every steps and at the end),
@@ -118,7 +122,7 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
                       weight_decay=weight_decay, part_vae_first=part_vae_first, cycle_after=cycle_after, seed=seed,
                       device=device,
                       vertex_parts=vertex_parts, checkpoint_every=checkpoint_every, eval_every=eval_every,
-                      time_limit=60.0 * time_limit, cpu_time_limit=60.0 * cpu_time_limit)
+                      time_limit=60.0 * time_limit, cpu_time_limit=60.0 * cpu_time_limit, precision=precision)
     config = Config(cycle=not no_cycle, edges=not no_edges)
     init_distributed(device)
     try:
@@ -132,7 +136,8 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
     if show:
         n_params = sum(p.numel() for p in run.model.parameters())
         click.echo(f"training on {len(run.data)} shapes of {shards} ({run.data.shards.category}), "
-                   f"{n_params / 1e6:.1f}M parameters, {run.world} process(es), device {device}; "
+                   f"{n_params / 1e6:.1f}M parameters, {run.world} process(es), device {device} "
+                   f"({run.precision}); "
                    f"steps {run.step + 1}..{steps}")
     from acapkit.cli.progress import Progress
 

@@ -260,7 +260,8 @@ class TreeBatch:
     levels : list of (int, int)
     edges : (E, 3) long       (row a, row b, type); a, b siblings
     sym_maps : (E, 3, 4) float, sym_known : (E,) bool
-    features : (P, V, 9) float, centers : (P, 3) float, vertices : (P, V, 3) float or None
+    features : (P, V, 9) float, or None (``collate(..., features=False)``)
+    centers : (P, 3) float, vertices : (P, V, 3) float or None
     vertex_mask : (P,) bool   the leaves whose vertex loss is computed this step
     items : list of ShapeItem the shapes, in batch order
     """
@@ -294,7 +295,7 @@ class TreeBatch:
         return len(self.levels)
 
 
-def collate(items, vertex_parts=None, seed=0, device="cpu", dtype=torch.float32):
+def collate(items, vertex_parts=None, seed=0, device="cpu", dtype=torch.float32, features=True):
     """Merge shapes into a :class:`TreeBatch`.
 
     Parameters
@@ -302,6 +303,9 @@ def collate(items, vertex_parts=None, seed=0, device="cpu", dtype=torch.float32)
     items : list of ShapeItem
     vertex_parts : int or None
       How many leaves (drawn with ``seed``) get the vertex loss; None = all with vertices.
+    features : bool
+      False leaves ``features`` None: the cycle's pair batch holds the batch's parts again,
+      whose features the model already has (``DSGNet.cycle_terms``).
     """
     node_base = np.cumsum([0] + [it.n_nodes for it in items])
     part_base = np.cumsum([0] + [len(it.centers) for it in items])
@@ -351,7 +355,7 @@ def collate(items, vertex_parts=None, seed=0, device="cpu", dtype=torch.float32)
         edges=t(edges, long),
         sym_maps=t(np.concatenate([it.sym_maps for it in items]).reshape(-1, 3, 4)),
         sym_known=t(np.concatenate([it.sym_known for it in items]), torch.bool),
-        features=t(cat("features")),
+        features=t(cat("features")) if features else None,
         centers=t(cat("centers")),
         vertices=t(cat("vertices")) if have_vertices else None,
         vertex_mask=t(mask, torch.bool),

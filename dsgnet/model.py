@@ -47,12 +47,12 @@ from dsgnet.modules import (
     PartDecoder,
     PartEncoder,
     Sampler,
+    WideLinear,
     act,
     box_points,
     kl_divergence,
-    part_squared_error,
-    part_squared_error_and_parts,
     point_chamfer,
+    unpooled_squared_error,
     world_size,
 )
 
@@ -151,7 +151,7 @@ class DSGNet(nn.Module):
             # to slot k, plus one (trained state, as batch-norm statistics: in checkpoints)
             self.register_buffer("slot_counts", torch.ones(n_labels, n_labels, K))
         self._pending_slots = None  # this process's additions not yet shared (sync_slot_counts)
-        pyramid = MeshPyramid()
+        pyramid = self.pyramid = MeshPyramid()
         self.struct_leaf = nn.Linear(n_labels + K, c.feat)
         self.struct_encoder = ChildEncoder(c.feat, c.hidden, n_labels + K, c.iterations, len(EDGE_TYPES))
         self.geom_encoder = ChildEncoder(c.feat, c.hidden, 0, c.iterations, len(EDGE_TYPES))
@@ -183,6 +183,11 @@ class DSGNet(nn.Module):
         out = torch.empty(x.shape, dtype=x.dtype, device=x.device)
         scale = 1.0 / self.feature_std
         return torch.addcmul(-self.feature_mean * scale, x, scale, out=out)
+
+    def part_targets(self, batch):
+        """The batch's :meth:`part_features` as the part VAE's losses and Enc_PG read them
+        (:class:`~dsgnet.modules.PartTargets`, at the coarse vertices)."""
+        return self.pyramid.targets(self.part_features(batch))
 
     def denormalize(self, features):
         return features * self.feature_std + self.feature_mean
@@ -243,10 +248,10 @@ class DSGNet(nn.Module):
 
     # -- teacher-forced decoding --------------------------------------------------------
 
-    def decode(self, batch, z_s, z_g, features=None):
+    def decode(self, batch, z_s, z_g, targets=None):
         """Decode codes ``(B, latent)`` along the batch's trees; the reconstruction losses.
 
-        ``features``: the batch's :meth:`part_features`, if already made.
+        ``targets``: the batch's :meth:`part_targets`, if already made.
 
         Returns
         -------
@@ -264,7 +269,7 @@ class DSGNet(nn.Module):
         root_box = self.box_head(fg, fs)
         add("box", point_chamfer(box_points(root_box), gt_points[batch.roots]), batch.shape[batch.roots])
         trace, leaf_inputs = [], []
-        features = self.part_features(batch) if features is None else features
+        targets = self.part_targets(batch) if targets is None else targets
         for d in range(batch.depth - 1):
             lo, hi = batch.levels[d]
             clo, chi = batch.levels[d + 1]
@@ -289,14 +294,15 @@ class DSGNet(nn.Module):
             trace.append({"inner": inner, "cpos": cpos, "slot": slot, "sd": sd, "clo": clo, "chi": chi})
             fs, fg = _pick(sd["children"], cpos, slot), _pick(gd["children"], cpos, slot)
         # every leaf's geometry in one Dec_PG call, in part order: it lines up with the batch's features
-        X, c = self.decode_leaf_geometry(*_in_part_order(leaf_inputs))
+        a, c = self.decode_leaf_geometry(*_in_part_order(leaf_inputs), output="coarse")
         shapes = batch.shape[_part_nodes(batch)]
         sel = torch.nonzero(batch.vertex_mask)[:, 0]
         if batch.vertices is None:
             sel = sel[:0]
-        error, X_sel = part_squared_error_and_parts(X, features, sel)  # X_sel: the vertex loss's parts
+        error, a_sel = unpooled_squared_error(a, targets, self.pyramid, sel)  # a_sel: the vertex loss's parts
         add("geometry", error + (c - batch.centers).pow(2).sum(-1), shapes)
         if len(sel):  # one differentiable ACAP decode for the whole batch
+            X_sel = self.pyramid.unpool(a_sel)
             v = self.acap(self.denormalize(X_sel.transpose(0, 1)), c[sel])
             add("vertex", (v - batch.vertices[sel]).pow(2).sum(-1).mean(-1), shapes[sel])
         return {name: terms[name] for name in RECON_TERMS}, trace
@@ -336,13 +342,14 @@ class DSGNet(nn.Module):
             context = torch.cat([torch.sigmoid(sd["exists"])[..., None], labels], dim=-1).detach()
         return self.geom_decoder(fg, edges=sd["edge_list"], context=context)
 
-    def decode_leaf_geometry(self, geometry, structure, pooled=False):
+    def decode_leaf_geometry(self, geometry, structure, output="vertices"):
         """Dec_PG: ``(n, feat), (n, feat) -> (V, n, 9)`` normalised vertex-major features, ``(n, 3)`` centres.
 
-        ``pooled``: the features as Enc_PG's first layer pools them, ``(2 Vc, n, 9)``
-        (:class:`~dsgnet.modules.PartDecoder`), for re-encoding without the full resolution.
+        ``output`` (:class:`~dsgnet.modules.PartDecoder`): ``"pooled"``, the features as
+        Enc_PG's first layer pools them, ``(2 Vc, n, 9)``, for re-encoding without the full
+        resolution; ``"coarse"``, ``a`` ``(2 Vc, n, 9)`` with ``X = pyramid.unpool a``, for the losses.
         """
-        return self.part_decoder(geometry, scale_grad(structure, self.config.structure_grad_geometry), pooled=pooled)
+        return self.part_decoder(geometry, scale_grad(structure, self.config.structure_grad_geometry), output=output)
 
     # -- decoding without ground truth ---------------------------------------------------
 
@@ -407,6 +414,12 @@ class DSGNet(nn.Module):
         s_root, g_root = self.encode(batch)
         return self.struct_sampler.mean(s_root), self.geom_sampler.mean(g_root)
 
+    def set_low_precision(self, enabled):
+        """Training products of the part VAE's widest layers in bfloat16 (:class:`~dsgnet.modules.WideLinear`)."""
+        for module in self.modules():
+            if isinstance(module, WideLinear):
+                module.low_precision = bool(enabled)
+
     @torch.no_grad()
     def calibrate_latent_norm(self, batches):
         """Set the samplers' :class:`~dsgnet.modules.LatentNorm` statistics to the exact
@@ -443,7 +456,7 @@ class DSGNet(nn.Module):
             child = torch.arange(tr["clo"], tr["chi"], device=cpos.device)
             leaf_inputs.append(_leaf_inputs(batch, gd, sd, child, cpos, slot))
             fg = _pick(gd["children"], cpos, slot)
-        return self.decode_leaf_geometry(*_in_part_order(leaf_inputs), pooled=True)
+        return self.decode_leaf_geometry(*_in_part_order(leaf_inputs), output="pooled")
 
     def traced_structure(self, batch, trace):
         """Soft label codes ``(N, n_labels + K)`` and predicted relations ``(E, 3)`` of a traced decode.
@@ -494,39 +507,46 @@ class DSGNet(nn.Module):
         (name -> (B,) per shape, detached).
         """
         w = self.config.weights
-        features = self.part_features(batch)
+        targets = self.part_targets(batch)
         codes = self.label_codes(batch.label, batch.instance)
-        cond, h = self.encode_parts(batch, codes, features, batch.centers)
+        cond, h = self.encode_parts(batch, codes, targets.pooled, batch.centers, pooled=True)
         z_p, mu_p, logvar_p = self.part_sampler(h, part_noise)
         terms = {}
         if self.config.part_vae or parts_only:
-            terms.update(self.part_terms(batch, features, cond, z_p, mu_p, logvar_p))
+            terms.update(self.part_terms(batch, targets, cond, z_p, mu_p, logvar_p))
         if not parts_only:
             s_root, g_root = self.encode(batch, codes=codes, part_geometry=mu_p)
             z_s, mu_s, logvar_s = self.struct_sampler(s_root, None if noise is None else noise[:, 0])
             z_g, mu_g, logvar_g = self.geom_sampler(g_root, None if noise is None else noise[:, 1])
-            recon, trace = self.decode(batch, z_s, z_g, features)
+            recon, trace = self.decode(batch, z_s, z_g, targets)
             terms.update(recon)
             terms["kl_s"] = kl_divergence(mu_s, logvar_s)
             terms["kl_g"] = kl_divergence(mu_g, logvar_g)
             if self.config.cycle and pair_batch is not None and batch.n_shapes > 1:
-                terms.update(self.cycle_terms(batch, pair_batch, trace, z_s, z_g, mu_s, mu_g))
+                terms.update(self.cycle_terms(batch, pair_batch, trace, z_s, z_g, mu_s, mu_g, targets))
         means = {name: value.mean() for name, value in terms.items()}
         loss = sum(w[name] * value for name, value in means.items())
         return {"loss": loss, "terms": means, "shape_terms": {k: v.detach() for k, v in terms.items()}}
 
-    def part_terms(self, batch, features, cond, z_p, mu_p, logvar_p):
+    def part_terms(self, batch, targets, cond, z_p, mu_p, logvar_p):
         """The part VAE's own terms (Eq. 1), per shape ``(B,)``: each part decoded from its
         own code, and the codes' KL."""
-        X, c = self.decode_leaf_geometry(z_p, cond)
+        a, c = self.decode_leaf_geometry(z_p, cond, output="coarse")
         shapes = batch.shape[_part_nodes(batch)]
-        per_part = {"part_recon": part_squared_error(X, features) + (c - batch.centers).pow(2).sum(-1),
+        error = unpooled_squared_error(a, targets, self.pyramid)[0]
+        per_part = {"part_recon": error + (c - batch.centers).pow(2).sum(-1),
                     "kl_p": kl_divergence(mu_p, logvar_p)}  # fmt: skip
         return {k: z_p.new_zeros(batch.n_shapes).index_add(0, shapes, v) for k, v in per_part.items()}
 
-    def cycle_terms(self, batch, pair_batch, trace, z_s, z_g, mu_s, mu_g):
-        """The Cycled Disentanglement terms ``cycle_code`` and ``cycle_recon``, per shape ``(B,)``."""
+    def cycle_terms(self, batch, pair_batch, trace, z_s, z_g, mu_s, mu_g, targets=None):
+        """The Cycled Disentanglement terms ``cycle_code`` and ``cycle_recon``, per shape ``(B,)``.
+
+        ``targets``: the batch's :meth:`part_targets`, if already made (the pair batch's
+        are the same parts', reordered: :func:`_pair_parts`).
+        """
         B = batch.n_shapes
+        targets = self.part_targets(batch) if targets is None else targets
+        pair_targets = targets.select(_pair_parts(batch, pair_batch))
         perm = torch.roll(torch.arange(B, device=z_s.device), -1)
         pooled_c, c_c = self.decode_geometry_along(batch, trace, z_g[perm])
         codes_c, edges_c = self.traced_structure(batch, trace)
@@ -535,7 +555,7 @@ class DSGNet(nn.Module):
         s_c = self.struct_sampler.mean(s_root, reuse_batch_stats=True)
         g_c = self.geom_sampler.mean(g_root, reuse_batch_stats=True)
         code = (s_c - mu_s.detach()).pow(2).sum(-1) + (g_c - mu_g[perm].detach()).pow(2).sum(-1)
-        pair_terms, _ = self.decode(pair_batch, torch.cat([s_c, z_s[perm]]), torch.cat([z_g, g_c]))
+        pair_terms, _ = self.decode(pair_batch, torch.cat([s_c, z_s[perm]]), torch.cat([z_g, g_c]), pair_targets)
         w = self.config.weights
         # B' = (S_B, G_C) is scored in full. A' = (S_C, G_A) only on its geometry: its tree comes
         # from S_C, which is not yet S_A, and fitting the structure decoder to it blurred A's
@@ -690,6 +710,17 @@ def _in_part_order(leaf_inputs):
     rows = torch.empty_like(parts)
     rows[parts] = torch.arange(len(parts), device=parts.device)
     return g.index_select(0, rows), s.index_select(0, rows)
+
+
+def _pair_parts(batch, pair_batch):
+    """``(2 P,)`` long: the part of ``batch`` behind each part of the cycle's ``pair_batch``
+    (its shapes, then the same rolled by one: parts are numbered shape by shape)."""
+    P = len(batch.centers)
+    if len(pair_batch.centers) != 2 * P:
+        raise ValueError(f"the cycle's pair batch has {len(pair_batch.centers)} parts, not twice the batch's {P}")
+    first = int((batch.shape[_part_nodes(batch)] == 0).sum())
+    parts = torch.arange(P, device=batch.centers.device)
+    return torch.cat([parts, parts.roll(-first)])
 
 
 def _part_nodes(batch):

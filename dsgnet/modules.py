@@ -6,6 +6,8 @@ serves one parent at a time (the per-shape reference path) and all parents of a 
 across a batch (the fast path).
 """
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 from scipy import sparse
@@ -96,6 +98,34 @@ def narrow_linear(layer, x):
     return y.reshape(*x.shape[:-1], layer.out_features)
 
 
+def native_bfloat16():
+    """True when this CPU multiplies bfloat16 matrices in hardware (AVX-512 BF16 or AMX):
+    there a bfloat16 product of the part VAE's widest layers runs 4-5x faster than float32."""
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
+
+
+class WideLinear(nn.Linear):
+    """``nn.Linear`` that multiplies in bfloat16 while training when :attr:`low_precision` is set.
+
+    For the part VAE's widest layers (``10816 x 256``, most of a step's floating-point
+    work). Mixed precision as on GPUs: the weights stay float32 (the optimiser updates
+    them); inputs and weights are rounded to bfloat16 for the product, which accumulates
+    in float32, is rounded to bfloat16 and returned as float32 (the gradients likewise).
+    Only products whose gradient is taken are rounded: evaluation (``model.eval()``) and
+    anything under ``torch.no_grad()`` (the checkpoint's code statistics) run in float32.
+    The same parameters as ``nn.Linear``, so checkpoints do not depend on it.
+    """
+
+    low_precision = False
+
+    def forward(self, x):
+        if not (self.low_precision and self.training and torch.is_grad_enabled()):
+            return super().forward(x)
+        bias = None if self.bias is None else self.bias.bfloat16()
+        return F.linear(x.bfloat16(), self.weight.bfloat16(), bias).float()
+
+
 class MeshConv(nn.Module):
     """Mesh graph convolution on the template: ``y_i = W_s x_i + W_n mean_{j ~ i} x_j + b``.
 
@@ -139,7 +169,11 @@ class MeshConv(nn.Module):
         vertices, one sparse product to the fine ones. The same function as
         ``self(U h)``, with no full-resolution intermediate.
         """
-        return unpool(torch.cat([narrow_linear(self.own, h), narrow_linear(self.neighbors, h)]))
+        return unpool(self.unpool_input(h))
+
+    def unpool_input(self, h):
+        """``a = [W_s h + b ; W_n h]`` ``(2 Vc, P, c_out)``, with :meth:`unpooled` ``= unpool a``."""
+        return torch.cat([narrow_linear(self.own, h), narrow_linear(self.neighbors, h)])
 
 
 class PartEncoder(nn.Module):
@@ -160,7 +194,7 @@ class PartEncoder(nn.Module):
         self.pyramid = pyramid
         self.conv1 = MeshConv(9, c1, pyramid.fine)
         self.conv2 = MeshConv(c1, c2, pyramid.coarse)
-        self.flat = nn.Linear(pyramid.n_coarse * c2, hidden)
+        self.flat = WideLinear(pyramid.n_coarse * c2, hidden)
         self.out = nn.Linear(hidden + 3 + cond, feat)
 
     def forward(self, features, centers, cond, pooled=False):
@@ -184,20 +218,44 @@ class PartDecoder(nn.Module):
         c1, c2 = channels
         self.pyramid, self.c2 = pyramid, c2
         self.inp = nn.Linear(feat + cond, hidden)
-        self.flat = nn.Linear(hidden, pyramid.n_coarse * c2)
+        self.flat = WideLinear(hidden, pyramid.n_coarse * c2)
         self.conv1 = MeshConv(c2, c1, pyramid.coarse)
         self.conv2 = MeshConv(c1, 9, pyramid.fine)
         self.center = nn.Sequential(nn.Linear(feat + cond, hidden), nn.LeakyReLU(SLOPE), nn.Linear(hidden, 3))
 
-    def forward(self, feat, cond, pooled=False):
-        """``pooled``: return ``pyramid.pool`` of the features ``(2 Vc, P, 9)``, what
-        :class:`PartEncoder` reads first, without the full-resolution features (the
-        cycle re-encodes decoded parts): pool after unpool is one sparse operator,
-        :attr:`MeshPyramid.roundtrip`, with fewer entries than the two."""
+    def forward(self, feat, cond, output="vertices"):
+        """``output``: what of the features ``X`` to return.
+
+        - ``"vertices"``: ``X`` itself ``(V, P, 9)``;
+        - ``"pooled"``: ``pyramid.pool X`` ``(2 Vc, P, 9)``, what :class:`PartEncoder`
+          reads first (the cycle re-encodes decoded parts): pool after unpool is one sparse
+          operator, :attr:`MeshPyramid.roundtrip`, with fewer entries than the two;
+        - ``"coarse"``: ``a`` ``(2 Vc, P, 9)`` with ``X = pyramid.unpool a``, for the losses
+          (:func:`unpooled_squared_error`), which then need no full-resolution ``X``.
+        """
         x = torch.cat([feat, cond], dim=-1)
         h = act(self.flat(act(self.inp(x)))).reshape(len(x), self.pyramid.n_coarse, self.c2)
         h = act(self.conv1(h.transpose(0, 1).contiguous()))
-        return self.conv2.unpooled(h, self.pyramid.roundtrip if pooled else self.pyramid.unpool), self.center(x)
+        a = self.conv2.unpool_input(h)
+        if output == "coarse":
+            return a, self.center(x)
+        if output not in ("vertices", "pooled"):
+            raise ValueError(f"unknown output {output!r}")
+        return (self.pyramid.roundtrip if output == "pooled" else self.pyramid.unpool)(a), self.center(x)
+
+
+class PartTargets(NamedTuple):
+    """A batch's normalised part features ``f`` ``(V, P, 9)`` as the part VAE reads them
+    (:meth:`MeshPyramid.targets`); no full-resolution copy is kept. Data: no gradient."""
+
+    pooled: torch.Tensor  # (2 Vc, P, 9) pyramid.pool f, Enc_PG's first input
+    projected: torch.Tensor  # (2 Vc, P, 9) unpool^T f
+    energy: torch.Tensor  # (P,) float64 |f|^2 of each part
+
+    def select(self, parts):
+        """The targets of parts ``(k,)`` long, in that order."""
+        return PartTargets(self.pooled.index_select(1, parts), self.projected.index_select(1, parts),
+                           self.energy.index_select(0, parts))  # fmt: skip
 
 
 class MeshPyramid:
@@ -206,7 +264,9 @@ class MeshPyramid:
     ``fine``, ``coarse``: neighbour means ``M`` on the template and on the half-resolution
     cube; ``pool = [D ; D M]`` ``(2 Vc, V)`` and ``unpool = [U, M U]`` ``(V, 2 Vc)``, the
     pooling of :func:`grid_pooling` fused with the template's neighbour mean;
-    ``roundtrip = pool unpool`` ``(2 Vc, 2 Vc)``, coarse to coarse.
+    ``roundtrip = pool unpool`` ``(2 Vc, 2 Vc)``, coarse to coarse; ``gram = unpool^T unpool``
+    ``(2 Vc, 2 Vc)``, with which :func:`unpooled_squared_error` scores ``unpool a`` at the
+    coarse vertices.
     """
 
     def __init__(self):
@@ -219,7 +279,19 @@ class MeshPyramid:
         self.pool = VertexOperator(sparse.vstack([down, down @ mean]))
         self.unpool = VertexOperator(sparse.hstack([up, mean @ up]))
         self.roundtrip = VertexOperator(self.pool.matrix @ self.unpool.matrix)  # 67k entries, the two 86k
+        self.gram = VertexOperator((self.unpool.matrix.T @ self.unpool.matrix).tocsr())  # 67k entries
+        self._targets = VertexOperator(sparse.vstack([self.pool.matrix, self.unpool.matrix.T]))
         self.n_coarse = len(cv)
+        self.n_fine = len(t.vertices)
+
+    def targets(self, features):
+        """:class:`PartTargets` of normalised features ``(V, P, 9)``: one sparse product."""
+        with torch.no_grad():
+            V, P, C = features.shape
+            both = self._targets(features)
+            energy = features.reshape(V, P * C).pow(2).sum(0, dtype=torch.float64).reshape(P, C).sum(1)
+        n = 2 * self.n_coarse
+        return PartTargets(both[:n], both[n:], energy)
 
 
 class _ScatterMax(torch.autograd.Function):
@@ -516,40 +588,45 @@ def kl_divergence(mu, logvar):
     return -0.5 * (1.0 + logvar - mu.pow(2) - logvar.exp()).sum(dim=-1)
 
 
-class _PartSquaredError(torch.autograd.Function):
+class _UnpooledSquaredError(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, target, parts):
-        d = x - target
-        ctx.save_for_backward(d, parts)
-        V, P, C = d.shape
-        # sum over vertices as rows of one (V, P C) matrix: 2x faster than over dims (0, 2), and more exact
-        return (d * d).reshape(V, P * C).sum(0).reshape(P, C).sum(1) / (V * C), x.index_select(1, parts)
+    def forward(ctx, a, projected, energy, pyramid, parts):
+        n, P, C = a.shape
+        residual = pyramid.gram(a) - projected  # unpool^T (unpool a - f)
+        # the two sums nearly cancel at a close fit: added up in float64
+        cross = (a * (residual - projected)).reshape(n, P * C).sum(0, dtype=torch.float64).reshape(P, C).sum(1)
+        ctx.scale = 1.0 / (pyramid.n_fine * C)
+        ctx.save_for_backward(residual, parts)
+        error = ((cross + energy) * ctx.scale).clamp_(min=0.0).to(a.dtype)
+        return error, a.index_select(1, parts)
 
     @staticmethod
     def backward(ctx, grad, grad_parts):
-        d, parts = ctx.saved_tensors
-        g = d * (grad * (2.0 / (d.shape[0] * d.shape[2])))[None, :, None]
-        grad_target = -g if ctx.needs_input_grad[1] else None
+        residual, parts = ctx.saved_tensors
+        g = residual * (grad * (2.0 * ctx.scale))[None, :, None]
         if grad_parts is not None and len(parts):
             g.index_add_(1, parts, grad_parts)
-        return g, grad_target, None
+        return g, None, None, None, None
 
 
-def part_squared_error(x, target):
-    """Mean squared difference per part of vertex-major features: ``(V, P, C), (V, P, C) -> (P,)``.
+def unpooled_squared_error(a, targets, pyramid, parts=None):
+    """Mean squared difference per part of ``X = pyramid.unpool a`` and the features of
+    ``targets``, without ``X``: ``(2 Vc, P, 9) -> (P,)``, and ``a.index_select(1, parts)``.
 
-    The same as ``(x - target).pow(2).mean((0, 2))`` in three passes over the features
-    instead of autograd's seven (the ACAP term runs over a million vertex rows a batch).
+    ``|U a - f|^2 = a^T (U^T U) a - 2 a^T (U^T f) + |f|^2``: one product with the Gram
+    matrix at the coarse vertices (:attr:`MeshPyramid.gram`) instead of the unpooling, the
+    squared difference and, backwards, the transposed unpooling, all at full resolution;
+    the gradient, ``2 U^T (U a - f)``, is that product less ``U^T f``. The value is the
+    difference of two sums of the size of ``|f|^2``, added up in float64: exact to about
+    ``1e-8`` of a part's mean ``f^2`` in float32 (rounding below zero reads 0); the
+    gradient has no such cancellation.
+
+    ``parts`` ``(k,)``: the parts whose ``a`` is also returned (the vertex loss decodes
+    them), from the same autograd node: ``a``'s gradient is then made in one pass, where a
+    separate ``index_select`` would fill a full-size zero gradient that autograd then adds.
     """
-    return _PartSquaredError.apply(x, target, x.new_zeros(0, dtype=torch.long))[0]
-
-
-def part_squared_error_and_parts(x, target, parts):
-    """:func:`part_squared_error` ``(P,)`` and ``x.index_select(1, parts)`` ``(V, k, C)``, as one
-    autograd node: ``x``'s gradient is then made in one pass, where a separate
-    ``index_select`` would fill a full-size zero gradient that autograd then adds.
-    """
-    return _PartSquaredError.apply(x, target, parts)
+    parts = a.new_zeros(0, dtype=torch.long) if parts is None else parts
+    return _UnpooledSquaredError.apply(a, targets.projected, targets.energy, pyramid, parts)
 
 
 # -- boxes as points ---------------------------------------------------------------------

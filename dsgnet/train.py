@@ -36,6 +36,7 @@ from acapkit.fileio import write_atomic
 from dsgnet import checkpoint, memory, tensorboard
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
+from dsgnet.modules import native_bfloat16
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -72,6 +73,20 @@ class Options:
     # Training shapes (a seeded sample, all when fewer) over which each checkpoint's code
     # statistics are computed exactly (DSGNet.calibrate_latent_norm)
     calibration_shapes: int = 512
+    # The part VAE's widest products in bfloat16 while training (dsgnet.modules.WideLinear):
+    # "auto" where the CPU has bfloat16 arithmetic (1.2-1.3x a step there), "float32", "bfloat16"
+    precision: str = "auto"
+
+
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def resolve_precision(name, device):
+    """``Options.precision`` made concrete: "auto" is bfloat16 on a CPU with bfloat16
+    arithmetic (:func:`~dsgnet.modules.native_bfloat16`), float32 elsewhere."""
+    if name != "auto":
+        return name
+    return "bfloat16" if torch.device(device).type == "cpu" and native_bfloat16() else "float32"
 
 
 def batch_indices(n, batch_size, step, seed):
@@ -115,8 +130,11 @@ class Run:
         self.device = torch.device(options.device)
         if self.device.type == "cpu":
             memory.retain_freed_memory()  # a step's large tensors reuse the heap: 1.15-1.8x (dsgnet/memory.py)
+        if options.precision not in PRECISIONS:
+            raise InputError("--precision", f"is {options.precision!r}; choose one of {', '.join(PRECISIONS)}")
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise InputError("--device", "cuda is not available on this machine")
+        self.precision = resolve_precision(options.precision, self.device)
         self.data = TreeDataset(shards, split=options.split)
         held_out = self.data.shards.split("test")
         self.eval_ids = sorted(held_out or self.data.ids)[: options.eval_shapes]
@@ -138,6 +156,7 @@ class Run:
             if self.rank == 0:
                 open(os.path.join(self.out, METRICS), "w").close()
                 self._write_config()
+        self.model.set_low_precision(self.precision == "bfloat16")
         if self.world > 1:  # every process starts from rank 0's parameters
             for p in self.model.parameters():
                 torch.distributed.broadcast(p.data, 0)
@@ -146,7 +165,7 @@ class Run:
 
     def _write_config(self):
         info = {"config": self.config.to_json(), "options": vars(self.options),
-                "lr_decay_every_steps": self.decay_every,
+                "lr_decay_every_steps": self.decay_every, "precision": self.precision,
                 "shards": os.path.abspath(self.data.path),
                 "template_sha256": self.data.shards.template_sha256, "category": self.data.shards.category,
                 "semantics": self.data.shards.semantics, "labels": self.data.vocab.labels}  # fmt: skip
@@ -237,8 +256,8 @@ class Run:
         seed = [o.seed, step, self.rank]
         batch = collate(items, o.vertex_parts // self.world, seed=seed, device=self.device)
         cycling = self.config.cycle and len(items) > 1 and step >= max(o.part_vae_first, o.cycle_after)
-        pair = collate(pair_items(items), o.vertex_parts // self.world, seed=seed + [1], device=self.device) \
-            if cycling else None  # fmt: skip
+        pair = collate(pair_items(items), o.vertex_parts // self.world, seed=seed + [1], device=self.device,
+                       features=False) if cycling else None  # fmt: skip
         return items, batch, pair
 
     def _inputs(self, step):

@@ -10,7 +10,7 @@ from acapkit.errors import InputError
 from acapkit.shards import open_shards
 from dsgnet import reference
 from dsgnet.data import TreeDataset, collate, shape_item
-from dsgnet.model import PART_TERMS, Config, DSGNet, match_children, matching_cost
+from dsgnet.model import PART_TERMS, Config, DSGNet, _pair_parts, match_children, matching_cost
 from dsgnet.modules import (
     LatentNorm,
     MeshConv,
@@ -20,9 +20,8 @@ from dsgnet.modules import (
     VertexOperator,
     grid_pooling,
     narrow_linear,
-    part_squared_error,
-    part_squared_error_and_parts,
     scatter_max,
+    unpooled_squared_error,
 )
 from dsgnet.train import pair_items
 
@@ -99,6 +98,23 @@ def test_cycle_terms_reach_both_encoders(data):
     # the code term flows back through the re-encoded C into the decoders that made it
     for module in ("part_decoder.", "geom_decoder.", "struct_decoder.labels"):
         assert any(n.startswith(module) and g.abs().sum() > 0 for n, g in grads.items()), module
+
+
+def test_the_pair_batch_reads_the_batch_s_own_part_targets(data):
+    # the cycle scores A' and B' against the batch's parts, reordered, not re-pooled
+    model = make_model(data)
+    items = [data[i] for i in range(len(data))]
+    batch, pair = collate(items), collate(pair_items(items))
+    mine = model.part_targets(batch).select(_pair_parts(batch, pair))
+    for a, b in zip(mine, model.part_targets(pair)):
+        torch.testing.assert_close(a, b)
+    noise = torch.randn(len(items), 2, model.config.latent)
+    model.eval()  # no running statistics or slot counts updated between the two calls
+    with_features = model(batch, pair, noise=noise)["terms"]
+    without = model(batch, collate(pair_items(items), features=False), noise=noise)["terms"]
+    assert "cycle_recon" in without and with_features == without
+    with pytest.raises(ValueError, match="pair batch has"):
+        _pair_parts(batch, collate(items[:-1]))
 
 
 def _cycle_gradients(model, items, term, shape=0):
@@ -246,9 +262,11 @@ def test_pooled_decode_re_encodes_as_the_full_resolution_one():
     feat = torch.randn(3, 32, dtype=torch.float64, requires_grad=True)
     cond = torch.randn(3, 16, dtype=torch.float64)
     X, c = dec(feat, cond)
-    pooled, c2 = dec(feat, cond, pooled=True)
+    pooled, c2 = dec(feat, cond, output="pooled")
     assert X.shape == (5402, 3, 9) and pooled.shape == (2 * 1352, 3, 9)
     torch.testing.assert_close(pooled, pyramid.pool(X))
+    coarse, _ = dec(feat, cond, output="coarse")
+    torch.testing.assert_close(pyramid.unpool(coarse), X)
     plain, fused = enc(X, c, cond), enc(pooled, c2, cond, pooled=True)
     torch.testing.assert_close(fused, plain)
     g = torch.randn_like(plain)
@@ -283,24 +301,29 @@ def test_scatter_max_matches_scatter_reduce_with_ties_and_empty_groups():
     torch.testing.assert_close(torch.autograd.grad(ours, values, g)[0], torch.autograd.grad(torch_, values, g)[0])
 
 
-def test_part_squared_error_and_its_gradient():
+def test_unpooled_squared_error_scores_the_unpooled_features_without_them():
     torch.manual_seed(0)
-    x = torch.randn(50, 4, 9, dtype=torch.float64, requires_grad=True)
-    target = torch.randn(50, 4, 9, dtype=torch.float64)
-    ours, plain = part_squared_error(x, target), (x - target).pow(2).mean((0, 2))
-    torch.testing.assert_close(ours, plain)
-    g = torch.randn(4, dtype=torch.float64)
-    torch.testing.assert_close(torch.autograd.grad(ours, x, g)[0], torch.autograd.grad(plain, x, g)[0])
-    # with the picked parts: the same values and one gradient for both uses of x
+    pyramid = MeshPyramid()
+    a = torch.randn(2 * 1352, 4, 9, dtype=torch.float64, requires_grad=True)
+    f = torch.randn(5402, 4, 9, dtype=torch.float64)
+    targets = pyramid.targets(f)
+    torch.testing.assert_close(targets.pooled, pyramid.pool(f))
+    torch.testing.assert_close(targets.energy, f.pow(2).sum((0, 2)))
     parts = torch.tensor([3, 1])
-    error, picked = part_squared_error_and_parts(x, target, parts)
+    error, picked = unpooled_squared_error(a, targets, pyramid, parts)
+    plain = (pyramid.unpool(a) - f).pow(2).mean((0, 2))
     torch.testing.assert_close(error, plain)
-    torch.testing.assert_close(picked, x[:, [3, 1]])
-    gp = torch.randn(50, 2, 9, dtype=torch.float64)
-    plain = (x - target).pow(2).mean((0, 2))
-    expected = torch.autograd.grad((plain * g).sum() + (x.index_select(1, parts) * gp).sum(), x)[0]
-    torch.testing.assert_close(torch.autograd.grad((error * g).sum() + (picked * gp).sum(), x)[0], expected)
-    assert torch.autograd.gradcheck(lambda y: part_squared_error_and_parts(y, target, parts), (x,))
+    torch.testing.assert_close(picked, a[:, [3, 1]])
+    # one gradient for both uses of a, as autograd's through the full-resolution features
+    g, gp = torch.randn(4, dtype=torch.float64), torch.randn(2 * 1352, 2, 9, dtype=torch.float64)
+    expected = torch.autograd.grad((plain * g).sum() + (a.index_select(1, parts) * gp).sum(), a)[0]
+    torch.testing.assert_close(torch.autograd.grad((error * g).sum() + (picked * gp).sum(), a)[0], expected)
+    # float32, a close fit (error 1e-4 of the features' mean square): what the cancellation costs
+    a32 = a.detach().float()
+    f32 = pyramid.unpool(a32) + 1e-2 * torch.randn(5402, 4, 9) * pyramid.unpool(a32).pow(2).mean().sqrt()
+    error32 = unpooled_squared_error(a32, pyramid.targets(f32), pyramid)[0].double()
+    plain32 = (pyramid.unpool(a32) - f32).double().pow(2).mean((0, 2))
+    assert ((error32 - plain32).abs() / plain32).max() < 1e-3  # 1e-4 here (float32 sums: 2e-3)
 
 
 # -- bad input, caught before training ----------------------------------------------------

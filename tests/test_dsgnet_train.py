@@ -50,6 +50,28 @@ def test_stopped_and_resumed_run_ends_like_an_uninterrupted_one(synchair_shards,
     assert os.path.exists(tmp_path / "b" / "loss.png")
 
 
+def test_precision_chooses_the_wide_layers_products_and_is_recorded(synchair_shards, tmp_path):
+    from acapkit.errors import InputError
+    from dsgnet.modules import WideLinear
+    from dsgnet.train import resolve_precision
+
+    assert resolve_precision("auto", "cuda") == "float32" and resolve_precision("float32", "cpu") == "float32"
+    with pytest.raises(InputError, match="--precision"):
+        Run(synchair_shards, tmp_path / "bad", Options(steps=1, precision="half", **FAST), small(), log=lambda *_: None)
+    runs = {}
+    for precision in ("float32", "bfloat16"):
+        run = Run(synchair_shards, tmp_path / precision, Options(steps=2, precision=precision, **FAST), small(),
+                  log=lambda *_: None)  # fmt: skip
+        wide = [m for m in run.model.modules() if isinstance(m, WideLinear)]
+        assert len(wide) == 2 and all(m.low_precision == (precision == "bfloat16") for m in wide)
+        run.train()
+        assert json.load(open(tmp_path / precision / "config.json"))["precision"] == precision
+        runs[precision] = losses(tmp_path / precision)
+    # the same first step (weights, batch, noise) to bfloat16's rounding, then apart
+    np.testing.assert_allclose(runs["bfloat16"][0], runs["float32"][0], rtol=2e-2)
+    assert runs["bfloat16"] != runs["float32"]
+
+
 def test_inputs_made_ahead_in_a_thread_train_as_made_in_the_step(synchair_shards, tmp_path, monkeypatch):
     import threading
 
@@ -128,13 +150,19 @@ def _ddp_config():
     return small(cycle=False, match_scores=0.0, slot_labels=False, slot_prior=0.0)
 
 
+# bfloat16 products round differently on half a batch than on all of it; the gloo tests
+# compare one process with two, so both run in float32
+EXACT = "float32"
+
+
 def _worker(rank, world, port, shards, out, result, config, steps=3):
     """One process of a gloo run; puts (rank, parameters, slot counts or None) on ``result``."""
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
     torch.set_num_threads(1)
     try:
-        options = Options(steps=steps, batch_size=4, eval_every=0, checkpoint_every=steps, vertex_parts=1000)
+        options = Options(steps=steps, batch_size=4, eval_every=0, checkpoint_every=steps, vertex_parts=1000,
+                          precision=EXACT)
         run = Run(shards, out, options, config, log=lambda *_: None)
         run.train()
         counts = run.model.slot_counts.numpy().copy() if config.slot_prior else None
@@ -161,7 +189,7 @@ def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
     """Each process takes half of every batch; averaged gradients give the single-process run."""
     params = _run_gloo(synchair_shards, str(tmp_path / "ddp"), _ddp_config())[0][0]
     torch.set_num_threads(1)
-    options = Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000)
+    options = Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000, precision=EXACT)
     single = Run(synchair_shards, tmp_path / "one", options, _ddp_config(), log=lambda *_: None)
     single.train()
     np.testing.assert_allclose(losses(tmp_path / "ddp"), losses(tmp_path / "one"), rtol=1e-5)
@@ -185,7 +213,7 @@ def test_two_gloo_processes_share_one_slot_history(synchair_shards, tmp_path):
     all hold the same counts, of every matched child of the global batch."""
     config = small(cycle=False, slot_prior=1.0)
     counts = {rank: c for rank, (_, c) in _run_gloo(synchair_shards, str(tmp_path / "ddp"), config, steps=2).items()}
-    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=1000)
+    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=1000, precision=EXACT)
     single = Run(synchair_shards, tmp_path / "one", options, config, log=lambda *_: None)
     single.train()
     np.testing.assert_array_equal(counts[0], counts[1])
