@@ -1,7 +1,7 @@
 """Overfit: does DSG-Net decode each training shape to its own tree?
 
     python benchmarks/bench_overfit.py [--structures 0-3] [--steps 400] [--batch-size 12] \
-        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--acap-encoding reference] [--precision auto] [--out DIR]
+        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--acap-encoding reference] [--precision float32] [--out DIR]
 
 Builds SynChair shards of four structures x four geometries (12 train shapes), trains
 ``--steps`` steps on them, and every ``--every`` steps decodes every training shape from
@@ -74,7 +74,7 @@ def main():
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-cycle", action="store_true")
-    ap.add_argument("--precision", default="auto", choices=PRECISIONS, help="of training (Options.precision)")
+    ap.add_argument("--precision", default=Options.precision, choices=PRECISIONS, help="of training")
     ap.add_argument("--out", help="folder for the shards and the run (default: a temporary one)")
     ap.add_argument("--weight", action="append", default=[], metavar="TERM=W", help="override a loss weight")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a Config field")

@@ -12,7 +12,8 @@ glibc's default allocation (large blocks unmapped when freed, so each step fault
 fresh pages) and scipy's sparse products; ``dsgnet.memory.retain_freed_memory`` as training
 uses it; the sparse products in ``dsgnet.csr``'s compiled kernel (numba); the widest
 layers in bfloat16 (``dsgnet.modules.WideLinear``) where the CPU has bfloat16 arithmetic,
-as ``dsgnet train`` runs by default there. Without --shards it
+as ``dsgnet train --precision auto`` runs there (the third row is the default, float32).
+Without --shards it
 first builds shards of 48 SynChair shapes (every 9th structure, 8 geometries) in a
 temporary folder (a few minutes).
 """
@@ -99,7 +100,7 @@ def main():
 
     print(f"{len(data)} training shapes, {parts:.1f} parts per shape, batch {B}, {n_params / 1e6:.1f}M parameters, "
           f"{torch.get_num_threads()} threads")  # fmt: skip
-    # each row adds one change to the one before; the last is how `dsgnet train` runs here
+    # each row adds one change to the one before; the third is how `dsgnet train` runs by default
     low = resolve_precision("auto", "cpu") == "bfloat16"
     settings = ["glibc default", "retained", "compiled sparse", "bfloat16" if low else "no bfloat16"]
     rows = {}

@@ -91,10 +91,10 @@ def info(device, quiet):
               help="Stop (with a checkpoint) after this many minutes of the process's CPU time, all threads "
                    "together (a fair budget when runs share a machine); 0: no limit.")
 @click.option("--threads", default=0, help="Torch CPU threads (0: torch's default, all cores).")
-@click.option("--precision", default="auto", show_default=True, type=click.Choice(["auto", "float32", "bfloat16"]),
+@click.option("--precision", default="float32", show_default=True, type=click.Choice(["auto", "float32", "bfloat16"]),
               help="Products of the part VAE's widest layers while training: bfloat16 (mixed precision, "
-                   "float32 weights) or float32; auto: bfloat16 on CPUs with bfloat16 arithmetic "
-                   "(AVX-512 BF16, AMX), float32 elsewhere. Evaluation is always float32.")
+                   "float32 weights; 1.1-1.2x a step, a looser fit) or float32; auto: bfloat16 on CPUs with "
+                   "bfloat16 arithmetic (AVX-512 BF16, AMX), float32 elsewhere. Evaluation is always float32.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress and no summary.")
 def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, seed, device, resume, no_cycle, no_edges,
           cycle_after, part_vae_first, vertex_parts, checkpoint_every, eval_every, time_limit, cpu_time_limit, threads,

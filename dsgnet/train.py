@@ -73,9 +73,10 @@ class Options:
     # Training shapes (a seeded sample, all when fewer) over which each checkpoint's code
     # statistics are computed exactly (DSGNet.calibrate_latent_norm)
     calibration_shapes: int = 512
-    # The part VAE's widest products in bfloat16 while training (dsgnet.modules.WideLinear):
-    # "auto" where the CPU has bfloat16 arithmetic (1.2-1.3x a step there), "float32", "bfloat16"
-    precision: str = "auto"
+    # The part VAE's widest products while training (dsgnet.modules.WideLinear): "float32";
+    # "bfloat16" (1.1-1.2x a step on a CPU with bfloat16 arithmetic, but it fit the overfit
+    # benchmark's mixes less closely: docs/benchmarks.md); "auto": bfloat16 where native
+    precision: str = "float32"
 
 
 PRECISIONS = ("auto", "float32", "bfloat16")
