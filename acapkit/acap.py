@@ -10,9 +10,11 @@ matrix of the rotation and ``S`` the symmetric stretch of the polar decompositio
   ``min sum_j w_ij |T e_ij - e'_ij|^2`` with ``w_ij = sqrt(sexp(c_ij))``, an extra row
   for the vertex normal (unit face normals averaged), an SVD polar
   decomposition with a reflection fix, and a rotation log made consistent across
-  neighbours (:func:`consistent_log`). With ``exact=True`` the fits are corrected, by
-  the least change relative to themselves, so that the decode gives the mesh back
-  (:meth:`ACAPReference.closed_gradients`; ``acapkit preprocess --acap-encoding exact``).
+  neighbours (:func:`consistent_log`). With ``encoding="exact"`` the fits are
+  corrected, by the least change relative to themselves, so that the decode gives the
+  mesh back (:meth:`ACAPReference.closed_gradients`); with ``"bounded"`` (what
+  ``acapkit preprocess`` writes) by as much of that change as brings the decode within
+  :data:`ROUND_TRIP_TOLERANCE` (:meth:`ACAPReference.bounded_gradients`).
 - :func:`decode` rebuilds positions from features: Rodrigues, ``T = R S``, and one
   cotangent-Laplacian solve whose factorisation depends only on the reference mesh and
   is cached (:class:`ACAPReference`).
@@ -38,6 +40,12 @@ IDENTITY_FEATURE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0])
 #: Scale of the extra normal row, times the mean one-ring edge length (authors' value).
 NORMAL_ROW_SCALE = 0.3
 TWO_PI = 2.0 * np.pi
+#: The largest round trip, over the bounding-box diagonal, that ``encode(...,
+#: tolerance=...)`` leaves (and a tenth of it on average): half of what a registered part
+#: may lose (5e-3 at worst, 5e-4 on average).
+ROUND_TRIP_TOLERANCE = 2.5e-3
+#: :func:`encode`'s choices of gradients: the authors' fits, bounded, exact.
+ENCODINGS = ("reference", "bounded", "exact")
 
 
 def sexp(x):
@@ -160,6 +168,41 @@ class ACAPReference:
                 break
             weight[kept <= 0.2] *= 10.0
         return T if best is None else T + best @ T
+
+    def bounded_gradients(self, deformed, T, tolerance=ROUND_TRIP_TOLERANCE):
+        """``T`` corrected just far enough that decoding it lies within ``tolerance`` of
+        ``deformed``, ``(n, 3, 3)``.
+
+        The round trip (vertex distances over the bounding-box diagonal) of the fits ``T``
+        is measured first; where its maximum is within ``tolerance`` and its mean within
+        ``tolerance / 10``, ``T`` comes back unchanged (the authors' features: every
+        similarity, most smooth parts). Otherwise the exact correction of
+        :meth:`closed_gradients` is applied in the fraction ``a`` that is needed: decode's
+        right-hand sides are linear in ``T``, so the decode of ``T + a (T' - T)`` is
+        ``(1 - a) decode(T) + a deformed`` and its round trip ``(1 - a)`` times the fits'.
+        That fraction of the least correction is the least correction that closes that
+        fraction of the gap, and less than the exact encoding changes.
+
+        Where that correction would turn a gradient inside out (``det <= 0``, a reflected
+        feature, where the fit's ``det > 0``), ``T`` comes back unchanged and the round
+        trip shows what the fits carry: a layout of the template that no smooth map gives
+        (SynChair's seats, whose plan-view rounding kinks along the caps' diagonals; their
+        exact corrections turn hundreds), where the fits are the better features to learn.
+        """
+        errors = self.round_trip_of_gradients(deformed, T)
+        scale = max(errors.max() / tolerance, errors.mean() / (0.1 * tolerance))
+        if not scale > 1.0:
+            return T
+        bounded = T + (1.0 - 1.0 / scale) * (self.closed_gradients(deformed, T) - T)
+        turned = (_det(bounded.reshape(-1, 9).T) <= 0) & (_det(T.reshape(-1, 9).T) > 0)
+        return T if turned.any() else bounded
+
+    def round_trip_of_gradients(self, deformed, T):
+        """Vertex distances ``(n,)`` between ``deformed`` and the decode of gradients ``T``
+        ``(n, 3, 3)`` about the same centre, over ``deformed``'s bounding-box diagonal."""
+        p = self.solve(self.rhs(T[None]))
+        p += deformed.mean(axis=0) - p.mean(axis=0)
+        return np.linalg.norm(p - deformed, axis=1) / np.linalg.norm(np.ptp(deformed, axis=0))
 
     def _closing_correction(self, deformed, T, weight):
         """The relative corrections ``E`` ``(n, 3, 3)`` of :meth:`closed_gradients`.
@@ -780,7 +823,8 @@ def _det(X):
 
 
 # -- public API ---------------------------------------------------------------------------
-def encode(reference_vertices, faces, deformed_vertices, consistency="global", exact=False):
+def encode(reference_vertices, faces, deformed_vertices, consistency="global", encoding="reference",
+           tolerance=ROUND_TRIP_TOLERANCE):
     """ACAP features of a deformed mesh relative to a reference with the same faces.
 
     Parameters
@@ -791,16 +835,23 @@ def encode(reference_vertices, faces, deformed_vertices, consistency="global", e
     consistency : {"global", "greedy", "none"}
       How rotation logs are chosen: :func:`consistent_log` (default),
       :func:`greedy_log` rooted at the smallest rotation, or principal logs.
-    exact : bool
-      False (default): the authors' one-ring fits, whose decode is off by up to about an
-      edge length at sharp creases (1.2e-2 of the diagonal on an L-shaped part). True:
-      those fits corrected so that :func:`decode` gives ``deformed_vertices`` back to
-      1e-12 (:meth:`ACAPReference.closed_gradients`; ``preprocess --acap-encoding exact``).
+    encoding : {"reference", "bounded", "exact"}
+      ``"reference"`` (default): the authors' one-ring fits, whose decode is off by up to
+      about an edge length at sharp creases (1.2e-2 of the diagonal on an L-shaped part).
+      ``"bounded"``: those fits corrected just far enough to decode within ``tolerance``
+      (:meth:`ACAPReference.bounded_gradients`; what ``acapkit preprocess`` writes).
+      ``"exact"``: corrected to decode back to ``deformed_vertices`` to 1e-12
+      (:meth:`ACAPReference.closed_gradients`).
+    tolerance : float
+      For ``"bounded"``: the largest round trip over the bounding-box diagonal (a tenth
+      of it on average).
 
     Returns
     -------
     features : (n, 9) float
     """
+    if encoding not in ENCODINGS:
+        raise ValueError(f"encoding must be one of {ENCODINGS}, not {encoding!r}")
     ref = reference_for(reference_vertices, faces)
     deformed = np.asarray(deformed_vertices, dtype=np.float64)
     if deformed.shape != ref.vertices.shape:
@@ -811,8 +862,10 @@ def encode(reference_vertices, faces, deformed_vertices, consistency="global", e
         bad = int((~np.isfinite(deformed).all(axis=1)).sum())
         raise InputError("deformed", f"{bad} vertices have NaN or infinite coordinates")
     T = ref.deformation_gradients(deformed)
-    if exact:
+    if encoding == "exact":
         T = ref.closed_gradients(deformed, T)
+    elif encoding == "bounded":
+        T = ref.bounded_gradients(deformed, T, tolerance)
     R, S = polar(T)
     axis, theta = rotations.matrix_to_axis_angle(R)
     if consistency == "global":

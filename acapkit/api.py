@@ -85,7 +85,7 @@ def encode(
     reference: Reference = None,
     faces: ArrayLike | None = None,
     consistency: Literal["global", "greedy", "none"] = "global",
-    exact: bool = False,
+    encoding: Literal["reference", "bounded", "exact"] = "bounded",
 ) -> FloatArray:
     """ACAP features of a deformed mesh relative to a reference with the same triangles.
 
@@ -100,10 +100,12 @@ def encode(
       vertices are put back in the reference's order when its triangles are the
       reference's; otherwise an :class:`InputError`.
     consistency : "global", "greedy" or "none"   how rotation logs are chosen
-    exact : bool
-      False: the authors' one-ring fits (their released features; off by up to an edge
-      length at sharp creases). True: corrected so that :func:`decode` gives ``vertices``
-      back to 1e-12, as ``acapkit preprocess --acap-encoding exact`` writes them.
+    encoding : "bounded", "reference" or "exact"
+      ``"bounded"`` (default, what ``acapkit preprocess`` writes): the authors' one-ring
+      fits, corrected where needed so that :func:`decode` gives ``vertices`` back within
+      2.5e-3 of the diagonal (``acapkit.acap.ROUND_TRIP_TOLERANCE``). ``"reference"``: the
+      fits alone (the authors' released features; off by up to an edge length at sharp
+      creases). ``"exact"``: corrected to decode back to 1e-12.
 
     Returns
     -------
@@ -117,7 +119,7 @@ def encode(
             v = meshio.match_vertex_order(v, f, ref_faces)
             if v is None:
                 raise InputError("faces", "differ from the reference's (encode needs one topology)")
-    return _acap.encode(ref_vertices, ref_faces, v, consistency=consistency, exact=exact)
+    return _acap.encode(ref_vertices, ref_faces, v, consistency=consistency, encoding=encoding)
 
 
 def decode(features: ArrayLike, reference: Reference = None, center: ArrayLike | None = None) -> FloatArray:

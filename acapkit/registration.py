@@ -903,8 +903,9 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
       placed in ``box`` (1 = volume kept, <= 0 = inverted); ``folded``: any inverted
       triangle or ``min_det <= 0`` (a vertex whose ACAP feature is a reflection);
       ``acap_roundtrip_mean`` / ``acap_roundtrip_max``: vertex distances between the
-      registered template and the decode of its ACAP encoding (:func:`acap_round_trip`);
-      ``diagonal``.
+      registered template and the decode of its ACAP features as the preprocess writes
+      them (:func:`acap_round_trip`), ``acap_fits_roundtrip_max`` the same with the
+      authors' fits alone (about an edge length at a sharp crease); ``diagonal``.
     """
     t = get_template()
     diag = float(np.linalg.norm(np.ptp(target_vertices, axis=0)))
@@ -917,7 +918,9 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
     det = np.linalg.det(T)
     if box is not None:
         det = det / np.linalg.det(box.rotation * (box.size * 2.0))
-    round_trip = acap_round_trip(registered) * np.linalg.norm(np.ptp(registered, axis=0)) / diag
+    to_part = np.linalg.norm(np.ptp(registered, axis=0)) / diag  # round trips over the part's diagonal
+    round_trip = acap_round_trip(registered) * to_part
+    fits_round_trip = acap_round_trip(registered, encoding="reference") * to_part
     return {
         "chamfer_mean": float(0.5 * (d_ab.mean() + d_ba.mean())),
         "chamfer_mean_sq": float(0.5 * ((d_ab**2).mean() + (d_ba**2).mean())),
@@ -927,25 +930,28 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
         "folded": bool(inverted > 0 or det.min() <= 0),
         "acap_roundtrip_mean": float(round_trip.mean()),
         "acap_roundtrip_max": float(round_trip.max()),
+        "acap_fits_roundtrip_max": float(fits_round_trip.max()),
         "diagonal": diag,
         "samples": int(samples),
     }
 
 
-def acap_round_trip(registered, exact=False):
+def acap_round_trip(registered, encoding="bounded"):
     """Per-vertex distance ``(5402,)`` between a registered template and the decode of its
     ACAP features (encode, then decode about the same centre), over the registered
     template's bounding-box diagonal.
 
-    With the authors' one-ring fits (default): exact (1e-10) for similarity transforms;
-    for a registration it measures how much of the shape those features carry back:
-    about 1e-4 on smooth parts, about an edge length at a sharp crease, and large where
-    a fold gives a vertex a reflected feature. ``exact``: with the exact encoding
-    (``preprocess --acap-encoding exact``; 1e-13 unless its system cannot be solved).
+    ``encoding`` (:data:`acapkit.acap.ENCODINGS`): ``"bounded"`` (default; what
+    ``acapkit preprocess`` writes) is within :data:`acapkit.acap.ROUND_TRIP_TOLERANCE`
+    unless its correction would reflect a gradient. ``"reference"``, the authors'
+    one-ring fits, measures how much of the shape they carry back: exact (1e-10) for
+    similarity transforms, about 1e-4 on smooth parts, about an edge length at a sharp
+    crease, and large where a fold gives a vertex a reflected feature. ``"exact"``:
+    1e-13 unless its system cannot be solved.
     """
     t = get_template()
     x = np.asarray(registered, dtype=np.float64)
-    return acap.round_trip(acap.encode(t.vertices, t.faces, x, exact=exact), x, reference=t)
+    return acap.round_trip(acap.encode(t.vertices, t.faces, x, encoding=encoding), x, reference=t)
 
 
 def count_inverted(registered, gradients=None):

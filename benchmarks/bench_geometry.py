@@ -197,16 +197,18 @@ def main():
     print(f"  per-vertex loop    {t_loop * 1e3:7.2f} ms   baseline, same S to {same:.1e}")
     print(f"  speed-up           {t_loop / t_enc:7.1f} x")
 
-    print("== exact encode: the fits corrected to decode back (acap.encode(..., exact=True)), single thread")
+    print("== corrected encodings: the fits corrected to decode back (acap.encode(..., encoding=...)), single thread")
     sheet = v * np.array([2.0, 2.0, 0.02])  # a thin sheet folded 90 degrees along a vertex row
     top = sheet[:, 1] > 0
     sheet[top] = sheet[top] @ rotations.exp_so3(np.array([np.pi / 2, 0.0, 0.0])).T
     for name, x in (("bent, tapered, twisted bar", part), ("folded sheet", sheet)):
-        t_exact = best_of(lambda x=x: acap.encode(v, f, x, exact=True), repeat=3)
         t_plain = best_of(lambda x=x: acap.encode(v, f, x), repeat=3)
-        trips = [acap.round_trip(acap.encode(v, f, x, exact=e), x).max() for e in (False, True)]
-        print(f"  {name}: exact {t_exact * 1e3:6.1f} ms, one-ring fits {t_plain * 1e3:5.1f} ms "
-              f"({t_exact / t_plain:.1f}x); round trip max {trips[1]:.1e} against {trips[0]:.1e} of the diagonal")
+        print(f"  {name}: one-ring fits {t_plain * 1e3:5.1f} ms, round trip max "
+              f"{acap.round_trip(acap.encode(v, f, x), x).max():.1e} of the diagonal")
+        for encoding in ("bounded", "exact"):
+            t = best_of(lambda x=x, e=encoding: acap.encode(v, f, x, encoding=e), repeat=3)
+            trip = acap.round_trip(acap.encode(v, f, x, encoding=encoding), x).max()
+            print(f"    {encoding:8s} {t * 1e3:6.1f} ms ({t / t_plain:4.1f}x the fits), round trip max {trip:.1e}")
 
     print("== decode one part, after the factorisation, single thread")
     features = acap.encode(v, f, part)

@@ -1,7 +1,7 @@
 """Overfit: does DSG-Net decode each training shape to its own tree?
 
     python benchmarks/bench_overfit.py [--structures 0-3] [--steps 400] [--batch-size 12] \
-        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--acap-encoding reference] [--precision float32] [--out DIR]
+        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--acap-encoding bounded] [--precision float32] [--out DIR]
 
 Builds SynChair shards of four structures x four geometries (12 train shapes), trains
 ``--steps`` steps on them, and every ``--every`` steps decodes every training shape from
@@ -35,7 +35,7 @@ def parse_range(text):
     return list(range(int(lo), int(hi or lo) + 1))
 
 
-def build_shards(folder, structures, variations=4, acap_encoding="reference"):
+def build_shards(folder, structures, variations=4, acap_encoding=Params.acap_encoding):
     shapes = os.path.join(folder, "shapes")
     synchair.generate(shapes, structures=structures, variations=variations, workers=2)
     params = Params(acap_encoding=acap_encoding)
@@ -67,7 +67,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--structures", default="0-3", help="SynChair structures, e.g. 0-3 or 10-13")
     ap.add_argument("--shards", help="existing shards (default: build them)")
-    ap.add_argument("--acap-encoding", default="reference", choices=ACAP_ENCODINGS, help="of the shards built")
+    ap.add_argument("--acap-encoding", default=Params.acap_encoding, choices=ACAP_ENCODINGS, help="of the shards built")
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--batch-size", type=int, default=12)
     ap.add_argument("--every", type=int, default=100)

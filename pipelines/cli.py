@@ -32,11 +32,13 @@ WRITE_FAILED = 74
               "past this many MiB (at most 256 shapes per shard either way).")
 @click.option("--repair", is_flag=True, help="Clean and isotropically remesh each part before registering it "
               "(pymeshlab, GPL: pip install 'acapkit[remesh]'); about a second more per part.")
-@click.option("--acap-encoding", type=click.Choice(ACAP_ENCODINGS), default="reference", show_default=True,
-              help="reference: the authors' one-ring fits, as their released features (off by up to an edge "
-              "length at sharp creases); exact: corrected to decode back to each registered part (to 1e-12), "
-              "which models fit closer on their training shapes but generalised worse in one SynChair run "
-              "(docs/benchmarks.md); about 0.2 s more per part.")
+@click.option("--acap-encoding", type=click.Choice(ACAP_ENCODINGS), default="bounded", show_default=True,
+              help="bounded: the authors' one-ring fits, corrected where needed to decode back within 2.5e-3 of "
+              "each part's diagonal, unless that would reflect a gradient (SynChair's seats keep their fits: "
+              "1e-2); reference: the fits alone, as the authors' released features (off by up to an edge length "
+              "at sharp creases); exact: corrected to decode back to 1e-12, which models fit closer on their "
+              "training shapes but generalised worse in one SynChair run (docs/benchmarks.md). A correction "
+              "costs 0.05-0.2 s a part.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, shard_mb, repair,
                        acap_encoding, quiet):
@@ -52,7 +54,7 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     Every shape's result is cached under a hash of its files and the parameters, so a run
     stopped at any moment restarts where it was, and an unchanged re-run rewrites
     byte-identical shards. About 1-2 s per registered part per core; template-topology
-    parts (SynChair) cost milliseconds (about 0.2 s with --acap-encoding exact).
+    parts (SynChair) cost milliseconds (about 0.2 s where a correction is tried).
 
     Exits 1 on bad input, 74 when an output cannot be written (a full disk): the work
     finished so far is kept, and the same command resumes from it.
@@ -95,6 +97,14 @@ class _WriteFailed(click.ClickException):
     exit_code = WRITE_FAILED
 
 
+def _listed(parts, shown=5):
+    """``shape[part], ...`` for the first few parts of a summary list, or 0."""
+    if not parts:
+        return 0
+    names = ", ".join(f"{p['shape_id']}[{p['part']}]" for p in parts[:shown])
+    return f"{len(parts)}: {names}" + (f" and {len(parts) - shown} more" if len(parts) > shown else "")
+
+
 def _print_summary(s, out_dir):
     rows = [
         ("shapes in", s["shapes_in"]),
@@ -110,9 +120,8 @@ def _print_summary(s, out_dir):
     if s.get("acap_roundtrip"):
         rt = s["acap_roundtrip"]
         rows.append(("ACAP round trip / diag", f"mean {rt['mean']:.1e}  max {rt['max']:.1e}"))
-    folded = s.get("parts_folded", [])
-    rows.append(("parts that fold", ", ".join(f"{p['shape_id']}[{p['part']}]" for p in folded[:5])
-                 + (f" and {len(folded) - 5} more" if len(folded) > 5 else "") if folded else 0))  # fmt: skip
+    rows.append(("round trip over 5e-3", _listed(s.get("parts_over_round_trip_limit", []))))
+    rows.append(("parts that fold", _listed(s.get("parts_folded", []))))
     rows += [(f"time: {k}", f"{v:.1f} s") for k, v in s["stage_seconds"].items()]
     rows += [("time: write shards", f"{s['write_seconds']:.1f} s"), ("wall time", f"{s['wall_seconds']:.1f} s")]
     width = max(len(k) for k, _ in rows)

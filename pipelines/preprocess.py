@@ -243,6 +243,11 @@ def _record(cache_root, outcome, synchair_entry):
     )
 
 
+#: A part whose written features decode further than this from it (over its diagonal) is
+#: listed in the summary: twice what the bounded encoding leaves where it can correct.
+ROUND_TRIP_LIMIT = 5e-3
+
+
 def _round_trip(parts):
     """Mean and worst ACAP round trip (the decode of the written features against the
     registered part, over its diagonal) over the parts that report it."""
@@ -278,6 +283,11 @@ def _summary(outcomes, rejections, wall, write_seconds):
         "parts_folded": [
             {"shape_id": o["shape_id"], "part": k, "inverted_triangles": r.get("inverted_triangles"), "min_det": r.get("min_det")}
             for o in outcomes for k, r in enumerate(o["registration"]) if r.get("folded")
+        ],  # fmt: skip
+        "parts_over_round_trip_limit": [
+            {"shape_id": o["shape_id"], "part": k, "acap_roundtrip_max": r["acap_roundtrip_max"]}
+            for o in outcomes for k, r in enumerate(o["registration"])
+            if (r.get("acap_roundtrip_max") or 0.0) > ROUND_TRIP_LIMIT
         ],  # fmt: skip
         "stage_seconds": stage_seconds,
         "write_seconds": round(write_seconds, 3),

@@ -24,7 +24,7 @@ from pipelines.cache import StageCache, content_key, folder_key
 PIPELINE_VERSION = "3"
 
 STAGES = ("ingest", "validate", "register", "encode", "relations")
-ACAP_ENCODINGS = ("exact", "reference")
+ACAP_ENCODINGS = acap.ENCODINGS
 
 
 @dataclass(frozen=True)
@@ -39,9 +39,10 @@ class Params:
     relation_samples : int      surface samples per part for relation detection
     repair : bool               clean and remesh each leaf before registering it
                                 (:func:`acapkit.repair.repair`, the ``[remesh]`` extra)
-    acap_encoding : str         ``"reference"``: the authors' one-ring fits; ``"exact"``:
-                                features that decode back to the registered part
-                                (:func:`acapkit.acap.encode` with ``exact=True``)
+    acap_encoding : str         :func:`acapkit.acap.encode`'s ``encoding``: ``"bounded"``
+                                (the fits corrected to decode back within
+                                ``acap.ROUND_TRIP_TOLERANCE``), ``"reference"`` (the
+                                authors' fits), ``"exact"``
     """
 
     category: str = None
@@ -49,7 +50,7 @@ class Params:
     registration: dict = field(default_factory=dict)
     relation_samples: int = 2048
     repair: bool = False
-    acap_encoding: str = "reference"
+    acap_encoding: str = "bounded"
 
     def __post_init__(self):
         if self.acap_encoding not in ACAP_ENCODINGS:
@@ -121,7 +122,7 @@ def _compute(folder, shape_id, key, params, cache_root, shapes):
     timings["register"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    features = encode_parts(registered, exact=params.acap_encoding == "exact")
+    features = encode_parts(registered, encoding=params.acap_encoding)
     for report, error in zip(reports, acap.round_trip(features, registered)):
         report["acap_roundtrip_mean"], report["acap_roundtrip_max"] = float(error.mean()), float(error.max())
     timings["encode"] = time.perf_counter() - clock
@@ -159,10 +160,10 @@ def _compute(folder, shape_id, key, params, cache_root, shapes):
     return outcome
 
 
-def encode_parts(registered, exact=True):
+def encode_parts(registered, encoding="bounded"):
     """ACAP features ``(k, 5402, 9)`` of registered parts ``(k, 5402, 3)``."""
     template = get_template()
-    return np.stack([acap.encode(template.vertices, template.faces, v, exact=exact) for v in registered])
+    return np.stack([acap.encode(template.vertices, template.faces, v, encoding=encoding) for v in registered])
 
 
 def register_leaf(mesh, params, cache, source="part"):

@@ -83,7 +83,7 @@ def kinked_sheet(angle=np.pi / 2):
 def test_exact_encoding_decodes_a_sharp_crease_back():
     sheet = kinked_sheet()
     assert decode_error(sheet, acap.encode(T.vertices, T.faces, sheet)) > 5e-3  # the one-ring fits: 1.0e-2
-    exact = acap.encode(T.vertices, T.faces, sheet, exact=True)
+    exact = acap.encode(T.vertices, T.faces, sheet, encoding="exact")
     assert decode_error(sheet, exact) < 1e-10
     # no gradient is turned inside out by the correction (two were, before the reweighting)
     fitted = T.acap.deformation_gradients(sheet)
@@ -96,12 +96,47 @@ def test_exact_encoding_decodes_a_sharp_crease_back():
 def test_exact_encoding_keeps_the_fits_where_they_are_a_gradient_field():
     R = Rotation.from_rotvec([0.3, -1.2, 2.0]).as_matrix()
     similar = 1.7 * T.vertices @ R.T
-    exact = acap.encode(T.vertices, T.faces, similar, exact=True)
+    exact = acap.encode(T.vertices, T.faces, similar, encoding="exact")
     assert np.abs(exact - acap.encode(T.vertices, T.faces, similar)).max() < 1e-9
+    assert np.array_equal(acap.encode(T.vertices, T.faces, similar, encoding="bounded"),
+                          acap.encode(T.vertices, T.faces, similar))  # fmt: skip
     bent = deform.bend(bar(), 1.2, axis=1, toward=0)  # decoded within 1e-3 from the fits
-    exact = acap.encode(T.vertices, T.faces, bent, exact=True)
+    exact = acap.encode(T.vertices, T.faces, bent, encoding="exact")
     assert decode_error(bent, exact) < 1e-10
     assert np.abs(exact - acap.encode(T.vertices, T.faces, bent)).mean() < 5e-3  # 2.8e-3
+
+
+def test_bounded_encoding_corrects_a_crease_just_to_the_tolerance():
+    sheet = kinked_sheet()
+    fits = T.acap.deformation_gradients(sheet)
+    trip = acap.round_trip(acap.encode(T.vertices, T.faces, sheet, encoding="bounded"), sheet)
+    # the decode is linear in the gradients: the fraction of the exact correction that is
+    # needed lands the worst vertex on the tolerance (the fits: 1.0e-2)
+    assert trip.max() == pytest.approx(acap.ROUND_TRIP_TOLERANCE, rel=1e-6)
+    assert trip.mean() < 0.1 * acap.ROUND_TRIP_TOLERANCE
+    bounded = T.acap.bounded_gradients(sheet, fits)
+    assert not ((np.linalg.det(bounded) <= 0) & (np.linalg.det(fits) > 0)).any()  # none turned
+    # a looser tolerance changes less; one the fits meet changes nothing
+    looser = T.acap.bounded_gradients(sheet, fits, 4 * acap.ROUND_TRIP_TOLERANCE)
+    assert 0 < np.abs(looser - fits).max() < np.abs(bounded - fits).max()
+    assert T.acap.bounded_gradients(sheet, fits, 2e-2) is fits
+
+
+def test_bounded_encoding_keeps_the_fits_where_its_correction_would_reflect_a_gradient():
+    # SynChair's seat: plan-view corners rounded by a radial map that kinks along the caps'
+    # diagonals; the fits decode to 1e-2, and every fraction of the exact correction that
+    # would bring that to the tolerance turns gradients of the thin slab inside out
+    from acapkit.synchair import Slab
+
+    seat = Slab((0.0, 0.45, 0.0), (0.5, 0.03, 0.42), 0.01, 0.05).map(2.0 * T.vertices)
+    fits = acap.encode(T.vertices, T.faces, seat)
+    assert acap.round_trip(fits, seat).max() > 2 * acap.ROUND_TRIP_TOLERANCE
+    assert np.array_equal(acap.encode(T.vertices, T.faces, seat, encoding="bounded"), fits)
+
+
+def test_encode_names_an_unknown_encoding():
+    with pytest.raises(ValueError, match="bounded"):
+        acap.encode(T.vertices, T.faces, T.vertices, encoding="smooth")
 
 
 def test_reflection_keeps_a_rotation_and_decodes():

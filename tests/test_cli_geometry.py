@@ -34,7 +34,7 @@ def test_template_obb_encode_decode_chain(tmp_path):
     assert run("encode", part, "-o", feats, "-q").exit_code == 0
     f = np.load(feats)
     assert f.shape == (5402, 9) and f.dtype == np.float64
-    assert np.abs(f - acap.encode(T.vertices, T.faces, demo_part())).max() < 1e-6  # OBJ keeps 9 digits
+    assert np.abs(f - acap.encode(T.vertices, T.faces, demo_part(), encoding="bounded")).max() < 1e-6  # OBJ keeps 9 digits
 
     decoded = tmp_path / "d.obj"
     center = demo_part().mean(axis=0)
@@ -42,8 +42,8 @@ def test_template_obb_encode_decode_chain(tmp_path):
     d, _ = meshio.load_mesh(decoded)
     assert np.linalg.norm(d - demo_part(), axis=1).max() < 2e-3 * np.linalg.norm(np.ptp(d, axis=0))
 
-    # --exact: the decode gives the part back to the OBJ's 9 digits
-    assert run("encode", part, "-o", feats, "--exact", "-q").exit_code == 0
+    # --encoding exact: the decode gives the part back to the OBJ's 9 digits
+    assert run("encode", part, "-o", feats, "--encoding", "exact", "-q").exit_code == 0
     assert run("decode", feats, "-o", decoded, "--center", *center).exit_code == 0
     d, _ = meshio.load_mesh(decoded)
     assert np.linalg.norm(d - demo_part(), axis=1).max() < 1e-7 * np.linalg.norm(np.ptp(d, axis=0))

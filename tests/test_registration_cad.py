@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from acapkit import meshio, obb, procedural, registration, rotations
+from acapkit import acap, meshio, obb, procedural, registration, rotations
 from acapkit.cli import main
 from acapkit.template import get_template
 
@@ -30,8 +30,10 @@ def test_sharp_l_parts_register_without_folds_into_their_corners(name, chamfer):
     r = result.report
     assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and not r["folded"], r
     # the authors' fits carry the sharp corner back only to about 1.2e-2 of the diagonal;
-    # the exact encoding (preprocess --acap-encoding exact) gives it back whole
-    assert r["acap_roundtrip_max"] > 5e-3 and registration.acap_round_trip(result.vertices, exact=True).max() < 1e-9
+    # the bounded features (what preprocess writes) to the tolerance, the exact ones whole
+    assert r["acap_fits_roundtrip_max"] > 5e-3, r
+    assert r["acap_roundtrip_max"] < 1.0001 * acap.ROUND_TRIP_TOLERANCE and r["acap_roundtrip_mean"] < 5e-4, r
+    assert registration.acap_round_trip(result.vertices, encoding="exact").max() < 1e-9
     # through the fold-free restart from the bent start (the coarse-to-fine fit folds here,
     # and so does its untangled start on the template: no refit from there)
     assert r["start"] == "bent" and r["fold_free_restart"] is True and r["fold_free_refit"] is None
@@ -240,7 +242,7 @@ def test_cli_register_warns_about_a_fold_and_reports_the_round_trip(tmp_path, mo
     assert "ACAP round trip" in result.output and "warning: the registration folds" in result.output
     data = json.loads(report.read_text())
     assert data["folded"] is True and data["acap_roundtrip_max"] > data["acap_roundtrip_mean"] > 0
-    assert data["acap_exact_roundtrip_max"] < 1e-9  # the exact encoding decodes even a fold back
+    assert data["acap_fits_roundtrip_max"] >= data["acap_roundtrip_max"]
 
 
 def test_preprocess_summary_flags_folded_parts_and_the_round_trip():
@@ -248,12 +250,13 @@ def test_preprocess_summary_flags_folded_parts_and_the_round_trip():
 
     good = {"method": "registration", "chamfer_mean": 1e-4, "inverted_triangles": 0, "folded": False,
             "acap_roundtrip_mean": 1e-4, "acap_roundtrip_max": 1e-3}  # fmt: skip
-    bad = dict(good, inverted_triangles=7, min_det=-0.2, folded=True, acap_roundtrip_max=4e-3)
+    bad = dict(good, inverted_triangles=7, min_det=-0.2, folded=True, acap_roundtrip_max=8e-3)
     outcomes = [{"shape_id": "a", "status": "ok", "registration": [good, bad], "parts": 2, "timings": {}},
                 {"shape_id": "b", "status": "ok", "registration": [good], "parts": 1, "timings": {}}]  # fmt: skip
     s = _summary(outcomes, [], 1.0, 0.1)
     assert s["parts_folded"] == [{"shape_id": "a", "part": 1, "inverted_triangles": 7, "min_det": -0.2}]
-    assert s["acap_roundtrip"] == {"mean": pytest.approx(1e-4), "max": 4e-3}
+    assert s["acap_roundtrip"] == {"mean": pytest.approx(1e-4), "max": 8e-3}
+    assert s["parts_over_round_trip_limit"] == [{"shape_id": "a", "part": 1, "acap_roundtrip_max": 8e-3}]
 
 
 def test_a_bent_part_registers_the_same_twice_in_one_process():

@@ -89,16 +89,19 @@ def obb_command(meshes, as_json, min_relative_size, quiet):
               help="Where to write the (V, 9) float64 features (.npy).")
 @click.option("--consistency", type=click.Choice(["global", "greedy", "none"]), default="global",
               show_default=True, help="How rotation logs are chosen across vertices.")
-@click.option("--exact", is_flag=True, help="Correct the one-ring fits so that `acapkit decode` gives DEFORMED "
-              "back to 1e-12 (`acapkit preprocess --acap-encoding exact`; the fits alone are off by up to an edge "
-              "length at sharp creases). About 0.1-0.2 s more for the template.")
+@click.option("--encoding", type=click.Choice(acap.ENCODINGS), default="bounded", show_default=True,
+              help="reference: the authors' one-ring fits (off by up to an edge length at sharp creases); "
+              "bounded: those fits corrected where needed so that `acapkit decode` gives DEFORMED back within "
+              "2.5e-3 of its diagonal (as `acapkit preprocess` writes them); exact: to 1e-12. The corrections "
+              "take 0.05-0.2 s for the template.")
 @quiet_option
-def encode(deformed, reference, output, consistency, exact, quiet):
+def encode(deformed, reference, output, consistency, encoding, quiet):
     """Encode DEFORMED as ACAP features relative to a reference mesh.
 
     Writes (V, 9) float64: per vertex [K01 K02 K12 S00 S01 S02 S11 S12 S22], K = log R
     and S the stretch of the deformation gradient's polar decomposition. About 20 ms
-    for the template; the authors' algorithm unless --exact.
+    for the template (the one-ring fits of the authors' algorithm; --encoding says how they
+    are corrected).
     """
     try:
         ref_vertices, ref_faces = _load_reference(reference)
@@ -112,7 +115,7 @@ def encode(deformed, reference, output, consistency, exact, quiet):
         _check_deformed(deformed, vertices)
         try:
             with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, in one line
-                features = acap.encode(ref_vertices, ref_faces, vertices, consistency=consistency, exact=exact)
+                features = acap.encode(ref_vertices, ref_faces, vertices, consistency=consistency, encoding=encoding)
         except np.linalg.LinAlgError:
             features = None
         if features is None or not np.isfinite(features).all():

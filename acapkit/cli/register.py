@@ -32,9 +32,10 @@ def register(meshes, output, report_path, seed, repair, quiet):
     Prints the quality: symmetric Chamfer distance (mean) and Hausdorff distance over
     the part's bounding-box diagonal, inverted triangles, the smallest
     deformation-gradient determinant and the ACAP round trip (decode of the encoded
-    result against it, over the diagonal) with the authors' one-ring fits (about an edge
-    length at a sharp crease) and with the exact encoding (`preprocess --acap-encoding exact`);
-    a folded result gets a warning, and ``"folded": true`` in the report.
+    result against it, over the diagonal) of the features `acapkit preprocess` writes
+    (within 2.5e-3 unless their correction would reflect a gradient) and of the authors'
+    one-ring fits alone (about an edge length at a sharp crease); a folded result gets a
+    warning, and ``"folded": true`` in the report.
     """
     source = ", ".join(meshes)
     try:
@@ -47,13 +48,11 @@ def register(meshes, output, report_path, seed, repair, quiet):
     except AcapkitError as exc:
         raise click.ClickException(str(exc)) from None
     template_faces = get_template().faces
-    exact_trip = registration.acap_round_trip(result.vertices, exact=True)  # preprocess --acap-encoding exact
-    exact = {"acap_exact_roundtrip_mean": float(exact_trip.mean()), "acap_exact_roundtrip_max": float(exact_trip.max())}
     try:
         meshio.save_obj(output, result.vertices, template_faces)
         if report_path:
             data = {"inputs": list(meshes), "output": output, "box": result.box.to_structurenet().tolist(),
-                    **result.report, **exact}  # fmt: skip
+                    **result.report}  # fmt: skip
             write_atomic(report_path, lambda fh: json.dump(data, fh, indent=1, sort_keys=True))
     except OSError as exc:
         raise click.ClickException(f"{exc.filename or output}: cannot write ({exc.strerror})") from None
@@ -63,7 +62,7 @@ def register(meshes, output, report_path, seed, repair, quiet):
             f"{source}: chamfer {r['chamfer_mean']:.2e}  hausdorff {r['hausdorff']:.2e} (of the diagonal)  "
             f"inverted {r['inverted_triangles']}  min det {r['min_det']:.3f}  "
             f"ACAP round trip {r['acap_roundtrip_mean']:.1e} mean / {r['acap_roundtrip_max']:.1e} max "
-            f"(exact encoding {exact['acap_exact_roundtrip_max']:.0e})  {r['seconds']:.2f} s"
+            f"(the fits alone {r['acap_fits_roundtrip_max']:.1e} max)  {r['seconds']:.2f} s"
         )
         if r["folded"]:
             click.echo(f"{source}: warning: the registration folds ({r['inverted_triangles']} inverted triangles, "
