@@ -32,7 +32,8 @@ def test_sharp_l_parts_register_without_folds_into_their_corners(name, chamfer):
     # the authors' fits carry the sharp corner back only to about 1.2e-2 of the diagonal;
     # the bounded features (what preprocess writes) to the tolerance, the exact ones whole
     assert r["acap_fits_roundtrip_max"] > 5e-3, r
-    assert r["acap_roundtrip_max"] < 1.0001 * acap.ROUND_TRIP_TOLERANCE and r["acap_roundtrip_mean"] < 5e-4, r
+    # (the tolerance is over the registered template's diagonal, the report over the part's)
+    assert r["acap_roundtrip_max"] < 1.02 * acap.ROUND_TRIP_TOLERANCE and r["acap_roundtrip_mean"] < 5e-4, r
     assert registration.acap_round_trip(result.vertices, encoding="exact").max() < 1e-9
     # through the fold-free restart from the bent start (the coarse-to-fine fit folds here,
     # and so does its untangled start on the template: no refit from there)
