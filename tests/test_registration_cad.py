@@ -193,7 +193,10 @@ def test_round_trip_is_exact_for_a_similarity_and_large_for_a_fold():
     folded = T.vertices.copy()
     top = T.vertices[:, 1] > 0.2499
     folded[top, 1] -= 0.45
-    assert registration.acap_round_trip(folded).max() > 1e-2
+    assert registration.acap_round_trip(folded, encoding="reference").max() > 1e-2
+    # the bounded features close it to the tolerance: the fold's gradients are reflections
+    # in the fits already, so the correction turns none
+    assert registration.acap_round_trip(folded).max() < 1.0001 * acap.ROUND_TRIP_TOLERANCE
 
 
 def test_t_soup_registers_without_folds_from_its_profile():
