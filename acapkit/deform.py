@@ -68,11 +68,14 @@ def round_section(points, radius, axis=1, half_extents=None):
     rectangle with its corners rounded to ``radius``.
 
     The bar is centred on the ``axis`` line through the origin; its sections are
-    ``|p[u]| <= a, |p[v]| <= b`` with ``u < v`` the other two axes. Each point moves along
-    the ray from the axis line through it, by the ratio of the rounded outline's distance
-    to the rectangle's in that direction: points on the flat parts of the faces stay, a
-    point in a corner zone moves onto the arc, and points inside (the end caps) follow
-    concentric copies of the outline.
+    ``|p[u]| <= a, |p[v]| <= b`` with ``u < v`` the other two axes. A point on the
+    rectangle moves along the ray from the axis line through it onto the rounded outline:
+    points on the flat parts of the faces stay, a point in a corner zone moves onto the
+    arc. Points inside (the end caps) follow the transfinite (Coons) blend of that
+    outline map over the rectangle, a smooth map onto the rounded section. (Until
+    2026-12-25 they followed concentric copies of the outline, which kinks along the
+    rectangle's diagonals: the authors' one-ring ACAP fits of a SynChair seat decoded
+    back only to 1e-2 of its diagonal, there.)
 
     Parameters
     ----------
@@ -96,22 +99,33 @@ def round_section(points, radius, axis=1, half_extents=None):
     r = min(max(float(radius), 0.0), a, b)
     if r <= 0.0:
         return p
-    x, z = np.abs(p[:, u]), np.abs(p[:, v])
-    level = np.maximum(x / a, z / b)  # 1 on the rectangle, concentric inside
-    inside = level > 1e-12
-    safe = np.where(inside, level, 1.0)
-    px, pz = x / safe, z / safe  # the ray's point on the rectangle
-    corner = inside & (px > a - r) & (pz > b - r)
-    norm = np.hypot(px, pz)
+    s, t = p[:, u] / a, p[:, v] / b  # the rectangle is [-1, 1]^2
+
+    def outline(s, t):  # the rectangle's boundary point (s a, t b) on the rounded outline, (n, 2)
+        return np.stack(_onto_rounded_outline(s * a, t * b, a, b, r), axis=-1)
+
+    one = np.ones_like(s)
+    ws = {c: ((1 + c * s) / 2)[:, None] for c in (-1, 1)}  # linear weights towards each side
+    wt = {c: ((1 + c * t) / 2)[:, None] for c in (-1, 1)}
+    blend = sum(ws[c] * outline(c * one, t) + wt[c] * outline(s, c * one) for c in (-1, 1))
+    blend -= sum(ws[i] * wt[j] * outline(i * one, j * one) for i in (-1, 1) for j in (-1, 1))
+    p[:, u], p[:, v] = blend.T
+    return p
+
+
+def _onto_rounded_outline(x, z, a, b, r):
+    """Points ``(x, z)`` on the rectangle ``|x| = a`` or ``|z| = b``, moved along their ray
+    from the centre onto the outline with corners rounded to ``r``: two ``(n,)`` arrays."""
+    ax, az = np.abs(x), np.abs(z)
+    corner = (ax > a - r) & (az > b - r)
+    norm = np.hypot(ax, az)
     norm = np.where(norm > 0.0, norm, 1.0)
     cx, cz = a - r, b - r
-    along = (px * cx + pz * cz) / norm
+    along = (ax * cx + az * cz) / norm
     # distance along the ray to the arc centred at (cx, cz)
     hit = along + np.sqrt(np.maximum(along * along - (cx * cx + cz * cz) + r * r, 0.0))
     ratio = np.where(corner, hit / norm, 1.0)
-    p[:, u] *= ratio
-    p[:, v] *= ratio
-    return p
+    return x * ratio, z * ratio
 
 
 def rounded_reach(half_extent, half_other, radius, offset):
