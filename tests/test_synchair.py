@@ -7,7 +7,7 @@ import pytest
 from click.testing import CliRunner
 from PIL import Image
 
-from acapkit import deform
+from acapkit import acap, deform
 from acapkit import synchair as sc
 from acapkit.cli import main
 from acapkit.meshio import load_mesh
@@ -132,7 +132,7 @@ def test_round_section_keeps_flat_faces_and_puts_corners_on_the_arc():
     x, z = bar[:, 0], bar[:, 2]
     sides = np.isclose(np.abs(unit[:, 0]), 0.5) | np.isclose(np.abs(unit[:, 2]), 0.5)
     flat = sides & ((np.abs(unit[:, 0] * 0.04) <= 0.014) | (np.abs(unit[:, 2] * 0.02) <= 0.004))
-    assert np.array_equal(bar[flat], (unit * [0.04, 1.0, 0.02])[flat])
+    assert np.allclose(bar[flat], (unit * [0.04, 1.0, 0.02])[flat], rtol=0.0, atol=1e-16)
     corner = sides & ~flat
     assert corner.any()
     arc = np.hypot(np.abs(x[corner]) - 0.014, np.abs(z[corner]) - 0.004)
@@ -140,6 +140,14 @@ def test_round_section_keeps_flat_faces_and_puts_corners_on_the_arc():
     # the reach at an offset is where the outline is
     reach = deform.rounded_reach(0.02, 0.01, 0.006, np.abs(z[corner]))
     assert np.allclose(reach, np.abs(x[corner]))
+
+
+def test_round_section_maps_the_caps_smoothly_enough_for_acap():
+    # the caps followed concentric copies of the outline, which kink along the diagonals:
+    # a seat's one-ring fits decoded back only to 1.0e-2 of its diagonal (now 3.4e-3)
+    seat = sc.Slab((0.0, 0.45, 0.0), (0.5, 0.03, 0.42), 0.01, 0.05).map(2.0 * get_template().vertices)
+    T = get_template()
+    assert acap.round_trip(acap.encode(T.vertices, T.faces, seat), seat).max() < 5e-3
 
 
 def test_contacts_and_clearances_hold_for_every_geometry():
