@@ -330,6 +330,11 @@ def register(vertices, faces, options=Options(), source="part"):
         # with fold-free steps it does not, and the coarse levels would only cost time
         x, untangle_steps = fold_free_fit(radial)
         start_name = "radial"
+    elif options.fold_free_restart and start_name == "profile":
+        # a branching part (a T): the profile start is fold-free and already has the reflex
+        # corners; the coarse-to-fine fit from it folded 88 faces, which the restart then
+        # had to undo from this same start, so it takes the fold-free fit alone
+        x, untangle_steps = fold_free_fit(place)
     else:
         x, level_start = _fit_levels(place, B, target, reverse, options)
         x, untangle_steps = _untangle(x, fine, target.project)
@@ -904,12 +909,25 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
       triangle or ``min_det <= 0`` (a vertex whose ACAP feature is a reflection);
       ``acap_roundtrip_mean`` / ``acap_roundtrip_max``: vertex distances between the
       registered template and the decode of its ACAP encoding (:func:`acap_round_trip`);
-      ``diagonal``.
+      ``diagonal``; ``inside_samples``: the part's samples left out as inside its material.
+
+      Where the part is several pieces (a union given as a soup: a T of two boxes), its
+      surface is the union's boundary: its samples whose outward side lies inside the
+      material (:func:`_inside_material`: the stem's top face inside the bar) are left
+      out of the part's side. A part of one piece keeps every sample. The template's side
+      measures against all the part's faces.
     """
     t = get_template()
     diag = float(np.linalg.norm(np.ptp(target_vertices, axis=0)))
     a = sample_surface(registered, t.faces, samples, seed)
-    b = sample_surface(target_vertices, target_faces, samples, seed + 1)
+    b, b_faces = sample_surface(target_vertices, target_faces, samples, seed + 1, return_faces=True)
+    target_faces = np.asarray(target_faces)
+    inside = np.zeros(len(b), dtype=bool)
+    if _pieces(target_faces, len(target_vertices)) > 1:
+        box = obb.fit_obb(target_vertices) if box is None else box
+        face_normals = outward_normals(target_vertices - box.center, target_faces, (box.rotation, box.size))
+        inside = _inside_material(b, face_normals[b_faces], target_vertices, target_faces, face_normals, 1e-4 * diag)
+        b = b[~inside]
     d_ab = points_to_mesh_distance(a, target_vertices, target_faces) / diag
     d_ba = points_to_mesh_distance(b, registered, t.faces) / diag
     T = t.acap.deformation_gradients(registered)
@@ -929,7 +947,31 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
         "acap_roundtrip_max": float(round_trip.max()),
         "diagonal": diag,
         "samples": int(samples),
+        "inside_samples": int(inside.sum()),
     }
+
+
+def _pieces(faces, count):
+    """How many pieces (connected through shared vertices) ``faces`` over ``count`` vertices form."""
+    faces = np.asarray(faces, dtype=np.int64)
+    rows = np.repeat(np.arange(len(faces)), 3)
+    incidence = sp.csr_matrix((np.ones(faces.size), (rows, faces.ravel())), shape=(len(faces), count))
+    return connected_components(incidence @ incidence.T, directed=False)[0]
+
+
+def _inside_material(points, normals, vertices, faces, face_normals, offset):
+    """``(k,) bool``: points on a part whose outward side lies inside its material: the
+    generalised winding number (libigl's fast winding number, over the faces wound along
+    ``face_normals``, the outward ones) above 1/2 at ``offset`` along their ``normals``.
+    On the boundary of the union of closed pieces that side is outside (about 0); on a
+    face inside the union (a piece's face within another piece) it is inside (about 1);
+    beside an open sheet it is about -1/2."""
+    import igl
+
+    flip = np.einsum("ij,ij->i", _face_normals(vertices, faces), face_normals) < 0
+    oriented = np.where(flip[:, None], faces[:, ::-1], faces).astype(np.int64)
+    probes = np.asarray(points, dtype=np.float64) + offset * normals
+    return igl.fast_winding_number(np.ascontiguousarray(vertices, dtype=np.float64), oriented, probes) > 0.5
 
 
 def acap_round_trip(registered, exact=False):
@@ -1141,7 +1183,7 @@ def _start(samples, rotation, size, B, distance, ratio):
     best, name = placed, "box"
     limit = ratio * box_distance
     for axis in range(3):
-        profile = _profile_placement(samples, rotation, size, axis)
+        profile = _relaxed(_profile_placement(samples, rotation, size, axis))
         x = profile(t)
         d = distance(x)
         if d < limit and distance.uncovered(x) <= COVERAGE * box_uncovered and not _folded_faces(_level(30), x).any():
@@ -1149,15 +1191,33 @@ def _start(samples, rotation, size, B, distance, ratio):
     return best, name
 
 
-def _profile_placement(samples, rotation, size, axis, sections=16, passes=2):
+def _relaxed(place):
+    """A placement whose folded faces' vertices are smoothed until none is folded
+    (:func:`_untangle` with no rings and no projection: the profile's reflex corners fold
+    the one-rings of the box's edge vertices there, 24 faces on the T, which three steps
+    undo; with the untangle's three rings and re-projection onto the samples' planes they
+    became 162)."""
+
+    def placed(p):
+        level = _level(int(round(np.sqrt((len(p) - 2) / 6.0))))  # 6 s^2 + 2 vertices
+        return _untangle(place(p), level, lambda q: q, rings=0)[0]
+
+    return placed
+
+
+def _profile_placement(samples, rotation, size, axis, sections=240, passes=0, grid=2001):
     """The box following the part's cross-sections along one of its axes, as a placement
     function: the samples are cut into ``sections`` equal slabs across ``axis``, each
-    slab's extent along the box's other two axes taken and smoothed over neighbouring slabs
-    (``passes`` of a 1/4, 1/2, 1/4 filter: a width that changes within one slab shears the
-    template's box edges there into folds), and the template's cross-section at each
-    height stretched onto the extent there (interpolated linearly between slab centres).
-    Along ``axis`` nothing changes, and across it each cross-section is an axis-aligned
-    scaling, so the map keeps every face's orientation where it is smooth.
+    slab's extent along the box's other two axes taken (and smoothed over neighbouring
+    slabs by ``passes`` of a 1/4, 1/2, 1/4 filter), and the template's cross-sections
+    stretched onto the extents (interpolated linearly between slab centres). The
+    template's rows go along ``axis`` by the **arc length of the profile** (the height and
+    the fastest-moving extent bound together, on ``grid`` heights), not by height: where
+    the part widens abruptly (under a T's bar) the profile runs across, and the box's sides
+    get rows there to cover the underside, instead of one row gap spanning it. Across
+    ``axis`` each cross-section is an axis-aligned scaling, so the map keeps every face's
+    orientation where it is smooth; at reflex corners the box's edge vertices fold
+    (:func:`_relaxed` smooths them).
 
     Parameters
     ----------
@@ -1176,9 +1236,14 @@ def _profile_placement(samples, rotation, size, axis, sections=16, passes=2):
     centres = np.concatenate([[-half], -half + (used + 0.5) * (2.0 * half / sections), [half]])
     lo, hi = np.vstack([lo[:1], lo, lo[-1:]]), np.vstack([hi[:1], hi, hi[-1:]])
 
+    height = np.linspace(-half, half, grid)
+    moves = [np.abs(np.diff(np.interp(height, centres, e[:, n]))) for e in (lo, hi) for n in range(2)]
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(height), np.max(moves, axis=0)))])
+
     def place(p):
         q = np.empty_like(p)
-        q[:, axis] = (p[:, axis] + HALF_EXTENT) / (2.0 * HALF_EXTENT) * 2.0 * half - half
+        u = (p[:, axis] + HALF_EXTENT) / (2.0 * HALF_EXTENT)
+        q[:, axis] = np.interp(u * arc[-1], arc, height)
         for n, o in enumerate(others):
             a, b = np.interp(q[:, axis], centres, lo[:, n]), np.interp(q[:, axis], centres, hi[:, n])
             q[:, o] = a + (p[:, o] + HALF_EXTENT) / (2.0 * HALF_EXTENT) * (b - a)

@@ -198,10 +198,43 @@ def test_t_soup_registers_without_folds_from_its_profile():
     r = registration.register(v, f, FAST).report
     # the centre curve runs through two of the three arms: that bent start left the third
     # uncovered (Chamfer 2.2e-2, Hausdorff 0.33, min det -0.10); the box following the
-    # part's cross-sections covers all three
-    assert r["start"] == "profile" and r["fold_free_restart"] is True
+    # part's cross-sections covers all three, and the fold-free fit alone goes from it
+    assert r["start"] == "profile" and r["fold_free_restart"] is None
     assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and not r["folded"], r
-    assert r["chamfer_mean"] < 5e-3 and r["hausdorff"] < 0.1, r
+    # the reflex corners under the bar: with rows by height (and the coarse-to-fine fit,
+    # then the restart) the template chamfered them by 3 cm (Chamfer 3.0e-3, Hausdorff 7e-2)
+    assert r["chamfer_mean"] < 4e-4 and r["hausdorff"] < 3e-2, r
+    # the stem's top face and the bar's bottom face where they touch lie inside the union
+    assert 0 < r["inside_samples"] < 0.1 * r["samples"], r
+
+
+def test_quality_report_measures_a_soup_against_the_union_boundary():
+    v, f = procedural.t_soup()
+    inside = registration._inside_material  # the report leaves out what this finds
+    from acapkit.sample import sample_surface
+
+    b, faces = sample_surface(v, f, 4000, 1, return_faces=True)
+    normals = registration._face_normals(v, f)  # trimesh's boxes face outward
+    flags = inside(b, normals[faces], v, f, normals, 1e-4)
+    touching = np.isclose(b[:, 1], -0.02) & (np.abs(b[:, 0]) < 0.02)  # stem top, bar bottom there
+    assert (flags == touching).mean() > 0.995 and flags.sum() > 0
+    # the same faces wound the other way round (normals turned out by the report) keep it
+    assert (inside(b, normals[faces], v, f[:, ::-1], normals, 1e-4) == flags).all()
+    # one piece: every sample counts, so the report is the plain one
+    box_v, box_f = procedural.CAD_PARTS["CAD straight leg"]()
+    r = registration.quality_report(T.vertices * 0.1, box_v, box_f, samples=2000)
+    assert r["inside_samples"] == 0
+    # the T's own template fit: the report without the inner faces is lower
+    x = registration.register(v, f, FAST).vertices
+    plain = registration.quality_report(x, v, f, samples=4000)
+    assert plain["inside_samples"] > 0
+    monkey = registration._pieces
+    try:
+        registration._pieces = lambda faces, count: 1  # as if one piece: inner faces count
+        soup = registration.quality_report(x, v, f, samples=4000)
+    finally:
+        registration._pieces = monkey
+    assert soup["inside_samples"] == 0 and soup["chamfer_mean"] > 1.5 * plain["chamfer_mean"]
 
 
 def test_profile_placement_follows_the_cross_sections_without_folds():
@@ -211,9 +244,16 @@ def test_profile_placement_follows_the_cross_sections_without_folds():
     samples = sample_surface(v - [0.0, -0.125, 0.0], f, 20000, 0)  # centred on its box
     place = registration._profile_placement(samples, np.eye(3), np.array([0.3, 0.29, 0.05]), 1)
     level = registration._level(30)
-    x = place(level.vertices)
+    raw = place(level.vertices)
+    assert registration._folded_faces(level, raw).any()  # the box's edges at the reflex corners
+    x = registration._relaxed(place)(level.vertices)
     assert not registration._folded_faces(level, x).any()
-    assert np.allclose(x[:, 1], level.vertices[:, 1] / 0.5 * 0.29)  # nothing moves along the axis
+    assert np.abs(x - raw).max() < 0.01  # a few vertices smoothed, by less than a row
+    # rows by arc length: ordered along the axis, and some of them under the bar
+    edge = np.isclose(level.vertices[:, 0], 0.25) & np.isclose(level.vertices[:, 2], 0.25)  # a box edge
+    rows = x[edge, 1][np.argsort(level.vertices[edge, 1])]
+    assert (np.diff(rows) >= 0).all()
+    assert (np.abs(rows - (-0.02 + 0.125)) < 2e-3).sum() >= 5  # the bar's underside, y = -0.02
     stem = x[:, 1] < -0.06  # well below the bar: as narrow as the stem, as deep as the part
     assert np.abs(x[stem, 0]).max() < 0.025 and np.isclose(np.abs(x[stem, 2]).max(), 0.025, atol=1e-3)
     assert np.isclose(np.abs(x[:, 0]).max(), 0.15, atol=1e-3)  # the bar's ends
