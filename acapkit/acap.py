@@ -169,33 +169,53 @@ class ACAPReference:
             weight[kept <= 0.2] *= 10.0
         return T if best is None else T + best @ T
 
-    def bounded_gradients(self, deformed, T, tolerance=ROUND_TRIP_TOLERANCE):
+    def bounded_gradients(self, deformed, T, tolerance=ROUND_TRIP_TOLERANCE, reweights=4):
         """``T`` corrected just far enough that decoding it lies within ``tolerance`` of
         ``deformed``, ``(n, 3, 3)``.
 
         The round trip (vertex distances over the bounding-box diagonal) of the fits ``T``
         is measured first; where its maximum is within ``tolerance`` and its mean within
         ``tolerance / 10``, ``T`` comes back unchanged (the authors' features: every
-        similarity, most smooth parts). Otherwise the exact correction of
-        :meth:`closed_gradients` is applied in the fraction ``a`` that is needed: decode's
-        right-hand sides are linear in ``T``, so the decode of ``T + a (T' - T)`` is
-        ``(1 - a) decode(T) + a deformed`` and its round trip ``(1 - a)`` times the fits'.
-        That fraction of the least correction is the least correction that closes that
-        fraction of the gap, and less than the exact encoding changes.
+        similarity, most smooth parts). Otherwise the least relative correction ``E`` that
+        closes the decode (:meth:`_closing_correction`, as in :meth:`closed_gradients`) is
+        applied in the fraction ``a`` that is needed, ``T <- (I + a E) T``: decode's
+        right-hand sides are linear in ``T``, so that decode is ``(1 - a) decode(T) + a
+        deformed`` and its round trip ``(1 - a)`` times the fits'. That fraction of the
+        least correction is the least correction that closes that fraction of the gap.
 
-        Where that correction would turn a gradient inside out (``det <= 0``, a reflected
-        feature, where the fit's ``det > 0``), ``T`` comes back unchanged and the round
-        trip shows what the fits carry: a layout of the template that no smooth map gives
-        (SynChair's seats, whose plan-view rounding kinks along the caps' diagonals; their
-        exact corrections turn hundreds), where the fits are the better features to learn.
+        Where it would turn a gradient inside out (``det(I + a E_i) <= 0`` where
+        ``det T_i > 0``: a new reflected feature), the weights of the vertices near it grow
+        tenfold and it is solved again, at most ``reweights`` times; if every try turns
+        one, the largest share of the last correction that turns none is applied (to
+        1/1000; none, where even that turns one), and the round trip shows what is left:
+        the T soup's inner corners keep 3.9e-3 of the fits' 1.5e-2.
         """
         errors = self.round_trip_of_gradients(deformed, T)
         scale = max(errors.max() / tolerance, errors.mean() / (0.1 * tolerance))
         if not scale > 1.0:
             return T
-        bounded = T + (1.0 - 1.0 / scale) * (self.closed_gradients(deformed, T) - T)
-        turned = (_det(bounded.reshape(-1, 9).T) <= 0) & (_det(T.reshape(-1, 9).T) > 0)
-        return T if turned.any() else bounded
+        fraction = 1.0 - 1.0 / scale
+        positive = _det(T.reshape(-1, 9).T) > 0
+        weight = np.ones(len(self.vertices))
+        for _ in range(reweights + 1):
+            try:
+                E = fraction * self._closing_correction(deformed, T, weight)
+            except ValueError:  # the system is not positive definite (a gradient of rank < 3)
+                break
+            if not np.isfinite(E).all():
+                break
+            kept = _det((np.eye(3) + E).reshape(-1, 9).T)
+            if not (positive & (kept <= 0)).any():
+                return T + E @ T
+            weight[positive & (kept <= 0.2)] *= 10.0
+        else:  # every try turns one: the largest share of the last that turns none
+            low, high = 0.0, 1.0
+            for _ in range(10):
+                mid = 0.5 * (low + high)
+                turns = (positive & (_det((np.eye(3) + mid * E).reshape(-1, 9).T) <= 0)).any()
+                low, high = (low, mid) if turns else (mid, high)
+            return T + low * E @ T
+        return T
 
     def round_trip_of_gradients(self, deformed, T):
         """Vertex distances ``(n,)`` between ``deformed`` and the decode of gradients ``T``

@@ -122,16 +122,18 @@ def test_bounded_encoding_corrects_a_crease_just_to_the_tolerance():
     assert T.acap.bounded_gradients(sheet, fits, 2e-2) is fits
 
 
-def test_bounded_encoding_keeps_the_fits_where_its_correction_would_reflect_a_gradient():
-    # SynChair's seat: plan-view corners rounded by a radial map that kinks along the caps'
-    # diagonals; the fits decode to 1e-2, and every fraction of the exact correction that
-    # would bring that to the tolerance turns gradients of the thin slab inside out
-    from acapkit.synchair import Slab
-
-    seat = Slab((0.0, 0.45, 0.0), (0.5, 0.03, 0.42), 0.01, 0.05).map(2.0 * T.vertices)
-    fits = acap.encode(T.vertices, T.faces, seat)
-    assert acap.round_trip(fits, seat).max() > 2 * acap.ROUND_TRIP_TOLERANCE
-    assert np.array_equal(acap.encode(T.vertices, T.faces, seat, encoding="bounded"), fits)
+def test_bounded_encoding_takes_the_share_of_a_correction_that_reflects_no_gradient():
+    # without reweighting, the sheet's correction to the tolerance turns gradients inside
+    # out; the largest share that turns none is taken
+    sheet = kinked_sheet()
+    fits = T.acap.deformation_gradients(sheet)
+    bounded = T.acap.bounded_gradients(sheet, fits, reweights=0)
+    assert not ((np.linalg.det(bounded) <= 0) & (np.linalg.det(fits) > 0)).any()
+    before, after = (T.acap.round_trip_of_gradients(sheet, g) for g in (fits, bounded))
+    assert acap.ROUND_TRIP_TOLERANCE < after.max() < 0.7 * before.max()  # 5.8e-3 of 1.0e-2
+    # a share of the correction scales the decode's error field as a whole
+    ratio = after / before
+    assert np.allclose(ratio[before > 1e-4], ratio.max(), rtol=1e-6)
 
 
 def test_encode_names_an_unknown_encoding():
