@@ -41,8 +41,8 @@ IDENTITY_FEATURE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0])
 NORMAL_ROW_SCALE = 0.3
 TWO_PI = 2.0 * np.pi
 #: The largest round trip, over the bounding-box diagonal, that ``encode(...,
-#: tolerance=...)`` leaves (and a tenth of it on average): half of what a registered part
-#: may lose (5e-3 at worst, 5e-4 on average).
+#: encoding="bounded")`` leaves where it can correct (and a tenth of it on average): half
+#: of what a registered part may lose (5e-3 at worst, 5e-4 on average).
 ROUND_TRIP_TOLERANCE = 2.5e-3
 #: :func:`encode`'s choices of gradients: the authors' fits, bounded, exact.
 ENCODINGS = ("reference", "bounded", "exact")
