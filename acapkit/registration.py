@@ -1,9 +1,10 @@
 """Non-rigid registration of the template box onto part meshes.
 
 The template is placed into the part's oriented box, or, where the part is bent (a
-curved slat, a torus segment, an L), into that box bent along the part's centre curve,
-or, where that curve leaves an arm of a branching part uncovered (a T), into the box
-following the part's cross-sections along one of its axes, and deformed onto the
+curved slat, a torus segment), into that box bent along the part's centre curve, or,
+where that curve leaves an arm of a branching part uncovered (a T) or the part has a
+sharp concave edge (an L), into the box following the part's cross-sections along one of
+its axes, and deformed onto the
 part's surface by a Gauss-Newton non-rigid ICP (in the spirit of
 Zollhofer et al.):
 
@@ -66,8 +67,9 @@ class Options:
     bent_start : float         start from the box bent along the part's centre curve when
                                that start's distance to the part is below this fraction of
                                the straight box's and it covers the part (:data:`COVERAGE`);
-                               where it is closer but does not (a T), the box following the
-                               part's cross-sections is tried (:func:`_start`); 0: always the
+                               where it is closer but does not (a T), or where the part has
+                               a sharp concave edge (an L), the box following the part's
+                               cross-sections is tried (:func:`_start`); 0: always the
                                straight box. Both already cover the part, so the reverse term
                                is off from them
     fold_free_refit : bool     where the result still folds after the untangle and the last
@@ -301,7 +303,9 @@ def register(vertices, faces, options=Options(), source="part"):
     # mapped onto its outline (below)
     distance = _SampleDistance(samples)
     ratio = 0.0 if flat else options.bent_start
-    place, start_name = _start(samples, box.rotation, box.size / scale, B, distance, ratio)
+    place, start_name = _start(
+        samples, box.rotation, box.size / scale, B, distance, ratio, lambda: _has_reflex_edge(target_v, f, face_normals)
+    )
     if start_name in ("bent", "profile"):
         options = replace(options, reverse_weight=0.0)
     radial = _radial_placement(target_v, f, box.rotation, box.size / scale, B) if flat else None
@@ -331,9 +335,10 @@ def register(vertices, faces, options=Options(), source="part"):
         x, untangle_steps = fold_free_fit(radial)
         start_name = "radial"
     elif options.fold_free_restart and start_name == "profile":
-        # a branching part (a T): the profile start is fold-free and already has the reflex
-        # corners; the coarse-to-fine fit from it folded 88 faces, which the restart then
-        # had to undo from this same start, so it takes the fold-free fit alone
+        # a branching part (a T) or one with a sharp concave edge (an L): the profile start
+        # is fold-free and already has the reflex corners; the coarse-to-fine fit from it
+        # folded 88 faces on the T, which the restart then had to undo from this same
+        # start, so it takes the fold-free fit alone
         x, untangle_steps = fold_free_fit(place)
     else:
         x, level_start = _fit_levels(place, B, target, reverse, options)
@@ -564,17 +569,25 @@ def _ray_hits_2d(origin, directions, a, b, chunk_entries=2**21):
     return near, far
 
 
+def _manifold_edges(faces):
+    """The edges of exactly two faces: the ``(3m, 2)`` half-edges (face ``k``'s are rows
+    ``k``, ``m + k``, ``2m + k``), each half-edge's face, and for each such edge its two
+    half-edges (``first``, ``second``: indices into them)."""
+    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    owner = np.tile(np.arange(len(faces)), 3)
+    _, group, count = np.unique(np.sort(half, axis=1), axis=0, return_inverse=True, return_counts=True)
+    group = group.ravel()
+    order = np.argsort(group, kind="stable")
+    order = order[count[group[order]] == 2]  # each manifold edge's two half-edges, adjacent
+    return half, owner, order[0::2], order[1::2]
+
+
 def _sharp_edge_points(vertices, faces, face_normals, angle, spacing):
     """Points ``(k, 3)`` every ``spacing`` along the part's sharp edges: edges of exactly
     two faces whose outward normals turn by more than ``angle`` degrees (convex or
     concave); none where the mesh has no such edge."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    owner = np.tile(np.arange(len(faces)), 3)
-    _, group, count = np.unique(e, axis=0, return_inverse=True, return_counts=True)
-    group = group.ravel()
-    order = np.argsort(group, kind="stable")
-    order = order[count[group[order]] == 2]  # each manifold edge's two half-edges, adjacent
-    first, second = order[0::2], order[1::2]
+    half, owner, first, second = _manifold_edges(faces)
+    e = np.sort(half, axis=1)
     cos = np.einsum("ij,ij->i", face_normals[owner[first]], face_normals[owner[second]])
     sharp = first[cos < np.cos(np.radians(angle))]
     a, b = vertices[e[sharp, 0]], vertices[e[sharp, 1]]
@@ -582,6 +595,34 @@ def _sharp_edge_points(vertices, faces, face_normals, angle, spacing):
     edge = np.repeat(np.arange(len(k)), k)
     t = (np.arange(len(edge)) - np.repeat(np.cumsum(k) - k, k) + 0.5) / k[edge]
     return a[edge] + t[:, None] * (b[edge] - a[edge])
+
+
+#: A part has a reflex edge where two faces turn inwards by more than this (degrees).
+REFLEX_EDGE = 45.0
+
+
+def _has_reflex_edge(vertices, faces, face_normals, angle=REFLEX_EDGE):
+    """Whether the part has a sharp concave edge (the L's inner corner): an edge of two
+    faces whose outward normals turn by more than ``angle`` degrees, with the second
+    face's far corner on the outer side of the first face's plane. Only edges whose two
+    faces, turned outward, run along it in opposite directions count: in a face soup
+    wound one way and another, a face the outward vote got wrong would make its
+    neighbours' edges read as folded back (the leg soup: twelve edges, turning 135-180
+    degrees)."""
+    faces = np.asarray(faces)
+    half, owner, first, second = _manifold_edges(faces)
+    if len(first) == 0:
+        return False
+    flip = np.einsum("ij,ij->i", _face_normals(vertices, faces), face_normals) < 0
+    a = np.where(flip[owner[first], None], half[first, ::-1], half[first])
+    b = np.where(flip[owner[second], None], half[second, ::-1], half[second])
+    consistent = (a[:, 0] == b[:, 1]) & (a[:, 1] == b[:, 0])
+    n1, n2 = face_normals[owner[first]], face_normals[owner[second]]
+    turned = np.einsum("ij,ij->i", n1, n2) < np.cos(np.radians(angle))
+    other = faces[owner[second]]
+    far = other[np.arange(len(other)), np.argmax((other != half[second, :1]) & (other != half[second, 1:]), axis=1)]
+    inwards = np.einsum("ij,ij->i", vertices[far] - vertices[half[first, 0]], n1) > 0
+    return bool((consistent & turned & inwards).any())
 
 
 class _Target:
@@ -1155,7 +1196,7 @@ class _SampleDistance:
 COVERAGE = 1.5
 
 
-def _start(samples, rotation, size, B, distance, ratio):
+def _start(samples, rotation, size, B, distance, ratio, reflex=lambda: False):
     """The first level's placement: the template in the box, bent along the part, or
     following the part's profile.
 
@@ -1164,7 +1205,18 @@ def _start(samples, rotation, size, B, distance, ratio):
     covers the part about as well as the box (:data:`COVERAGE`), so straight parts keep
     the box start. Where it is closer but leaves part of the part uncovered (a branching
     part: a T), the box following the part's cross-sections along one of its axes
-    (:func:`_profile_placement`) is tried under the same tests, and must not fold.
+    (:func:`_profile_placement`) is tried under the same tests, and must not fold. Where
+    the bent placement covers the part but the part has a sharp concave edge (``reflex()``,
+    asked only then: an L's inner corner, which the bent placement rounds off, as it
+    rounds the outer one), the profile is tried too, and taken where it is also closer
+    than the bent placement: its 160 slabs' extents eroded by one slab, along the axis
+    whose profile runs least sideways (the L's leg: 1.7 times its height against 2.0
+    along the arm; the rows that run along the profile's step crowd on the side that does
+    not step, and fewer crowd there). With 240 slabs (a 1.25 mm step instead of 1.9 mm)
+    the crowded rows' gradients kept a determinant of about 2e-3, which the bounded
+    encoding's correction would turn inside out, so the L-corner's round trip came to
+    5-7e-3 at five sampling seeds of eight (2.5e-3, the tolerance, at every one now); the
+    closer axis is a matter of 1-3% and changes with the seed.
 
     Returns
     -------
@@ -1183,19 +1235,39 @@ def _start(samples, rotation, size, B, distance, ratio):
     t = get_template().vertices
     box, curved = placed(t), bent(t)
     box_distance, box_uncovered = distance(box), distance.uncovered(box)
-    if not distance(curved) < ratio * box_distance:
+    bent_distance = distance(curved)
+    if not bent_distance < ratio * box_distance:
         return placed, "box"
     if distance.uncovered(curved) <= COVERAGE * box_uncovered:
+        if reflex():
+            profile = _closest_profile(
+                samples, rotation, size, distance, bent_distance, box_uncovered, True, sections=160, erode=1
+            )
+            if profile is not None:
+                return profile, "profile"
         return bent, "bent"
-    best, name = placed, "box"
-    limit = ratio * box_distance
+    profile = _closest_profile(samples, rotation, size, distance, ratio * box_distance, box_uncovered)
+    return (placed, "box") if profile is None else (profile, "profile")
+
+
+def _closest_profile(samples, rotation, size, distance, limit, box_uncovered, shortest=False, **profile):
+    """The closest of the three axes' (relaxed) profile placements
+    (:func:`_profile_placement` with ``profile``'s settings) whose ``distance`` is below
+    ``limit``, which covers the part about as well as the box (:data:`COVERAGE`) and folds
+    nothing; None where none does. ``shortest``: of those, the one whose profile runs
+    least sideways (its arc length over its height) instead of the closest."""
+    t = get_template().vertices
+    best, best_key = None, np.inf
     for axis in range(3):
-        profile = _relaxed(_profile_placement(samples, rotation, size, axis))
-        x = profile(t)
+        raw = _profile_placement(samples, rotation, size, axis, **profile)
+        placement = _relaxed(raw)
+        x = placement(t)
         d = distance(x)
-        if d < limit and distance.uncovered(x) <= COVERAGE * box_uncovered and not _folded_faces(_level(30), x).any():
-            best, name, limit = profile, "profile", d
-    return best, name
+        key = raw.arc if shortest else d
+        if d < limit and key < best_key and distance.uncovered(x) <= COVERAGE * box_uncovered:
+            if not _folded_faces(_level(30), x).any():
+                best, best_key = placement, key
+    return best
 
 
 def _relaxed(place):
@@ -1212,7 +1284,7 @@ def _relaxed(place):
     return placed
 
 
-def _profile_placement(samples, rotation, size, axis, sections=240, passes=0, grid=2001):
+def _profile_placement(samples, rotation, size, axis, sections=240, passes=0, grid=2001, erode=0):
     """The box following the part's cross-sections along one of its axes, as a placement
     function: the samples are cut into ``sections`` equal slabs across ``axis``, each
     slab's extent along the box's other two axes taken (and smoothed over neighbouring
@@ -1225,6 +1297,15 @@ def _profile_placement(samples, rotation, size, axis, sections=240, passes=0, gr
     ``axis`` each cross-section is an axis-aligned scaling, so the map keeps every face's
     orientation where it is smooth; at reflex corners the box's edge vertices fold
     (:func:`_relaxed` smooths them).
+
+    A slab's extent is its samples' widest, so a step in the profile (a face across
+    ``axis``) lands up to one slab into the narrower side: the L's arm top lies exactly
+    on a slab boundary (4/30 of the height at 240 slabs), all its samples fall into the
+    first slab of the leg, and the arm came out a slab (1.25 mm) too high, its rows
+    interpolated up to 1.9 mm above it. ``erode`` passes take each slab's extent no wider
+    than the narrower of its neighbours' (the min filter on the upper extents, the max
+    on the lower), which puts such a step back between the two slabs it lies between (the
+    reflex-edge start, :func:`_start`; the T's start keeps 0).
 
     Parameters
     ----------
@@ -1239,6 +1320,9 @@ def _profile_placement(samples, rotation, size, axis, sections=240, passes=0, gr
     used = np.unique(slab)
     lo = np.array([local[slab == k][:, others].min(axis=0) for k in used])
     hi = np.array([local[slab == k][:, others].max(axis=0) for k in used])
+    for _ in range(erode):  # each slab's extent no wider than its neighbours' (below)
+        lo[1:-1] = np.maximum(lo[1:-1], np.maximum(lo[:-2], lo[2:]))
+        hi[1:-1] = np.minimum(hi[1:-1], np.minimum(hi[:-2], hi[2:]))
     lo, hi = _smooth_rows(lo, passes), _smooth_rows(hi, passes)
     centres = np.concatenate([[-half], -half + (used + 0.5) * (2.0 * half / sections), [half]])
     lo, hi = np.vstack([lo[:1], lo, lo[-1:]]), np.vstack([hi[:1], hi, hi[-1:]])
@@ -1256,6 +1340,7 @@ def _profile_placement(samples, rotation, size, axis, sections=240, passes=0, gr
             q[:, o] = a + (p[:, o] + HALF_EXTENT) / (2.0 * HALF_EXTENT) * (b - a)
         return q @ rotation.T
 
+    place.arc = float(arc[-1] / (2.0 * half))  # 1: the profile never runs sideways
     return place
 
 

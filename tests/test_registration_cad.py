@@ -23,25 +23,74 @@ def test_cad_parts_register_without_folds_and_round_trip(name):
     assert r["acap_roundtrip_mean"] < 5e-4 and r["acap_roundtrip_max"] < 5e-3
 
 
-@pytest.mark.parametrize("name, chamfer", [("CAD L-corner", 3.5e-4), ("L-bracket", 4.5e-4)])
-def test_sharp_l_parts_register_without_folds_into_their_corners(name, chamfer):
+@pytest.mark.parametrize("name", ["CAD L-corner", "L-bracket"])
+def test_sharp_l_parts_register_without_folds_into_their_corners(name):
     v, f = {**procedural.CAD_PARTS, **procedural.PARTS}[name]()
     result = registration.register(v, f, FAST)
     r = result.report
     assert r["inverted_triangles"] == 0 and r["min_det"] > 0 and not r["folded"], r
-    # the authors' fits carry the sharp corner back only to about 1.2e-2 of the diagonal;
+    # the authors' fits carry the sharp corner back only to about 1.3e-2 of the diagonal;
     # the bounded features (what preprocess writes) to the tolerance, the exact ones whole
     assert r["acap_fits_roundtrip_max"] > 5e-3, r
     # (the tolerance is over the registered template's diagonal, the report over the part's)
     assert r["acap_roundtrip_max"] < 1.02 * acap.ROUND_TRIP_TOLERANCE and r["acap_roundtrip_mean"] < 5e-4, r
     assert registration.acap_round_trip(result.vertices, encoding="exact").max() < 1e-9
-    # through the fold-free restart from the bent start (the coarse-to-fine fit folds here,
-    # and so does its untangled start on the template: no refit from there)
-    assert r["start"] == "bent" and r["fold_free_restart"] is True and r["fold_free_refit"] is None
-    # the sharp edges pull the template into the outer corner, which one template edge
-    # used to cut off: L-corner Chamfer 5.1e-4 and Hausdorff 3.6e-2 without them (L-bracket
-    # 4.7e-4, 3.1e-2); now 3.0e-4 and 2.2e-2 (3.9e-4, 2.2e-2)
-    assert r["chamfer_mean"] < chamfer and r["hausdorff"] < 2.7e-2, r
+    # from the profile start (it has the outer corner as a box corner and rows along the
+    # inner one), fitted with fold-free steps alone; from the bent start, which rounds both
+    # corners, the coarse-to-fine fit folded and the fold-free restart took Chamfer 2.8e-4
+    # (L-bracket 3.8e-4), 6.4e-4 at seed 1, Hausdorff 2.3e-2; now 2.3e-4 and 2.0e-2 (2.3e-4, 2.4e-2)
+    assert r["start"] == "profile" and r["fold_free_restart"] is None and r["fold_free_refit"] is None, r
+    assert r["chamfer_mean"] < 3e-4 and r["hausdorff"] < 2.5e-2, r
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_l_corner_registers_into_its_corners_at_other_sampling_seeds(seed):
+    # the bent start's restart: Chamfer 6.4e-4, 2.7e-4, 3.6e-4 at seeds 1-3 (now 2.5e-4 to 2.7e-4)
+    v, f = procedural.CAD_PARTS["CAD L-corner"]()
+    r = registration.register(v, f, registration.Options(seed=seed, report_samples=4000)).report
+    assert r["start"] == "profile" and r["inverted_triangles"] == 0 and not r["folded"], r
+    assert r["chamfer_mean"] < 3e-4 and r["hausdorff"] < 2.5e-2, r
+    assert r["acap_roundtrip_max"] < 1.02 * acap.ROUND_TRIP_TOLERANCE, r
+
+
+def test_reflex_edges_are_the_l_parts_inner_corners_only():
+    parts = {**procedural.CAD_PARTS, **procedural.PARTS, "T soup": procedural.t_soup}
+    found = {}
+    for name, build in parts.items():
+        v, f, _ = registration.clean_mesh(*build())
+        box = obb.fit_obb(v)
+        normals = registration.outward_normals(v - box.center, f, (box.rotation, box.size))
+        found[name] = registration._has_reflex_edge(v, f, normals)
+    assert {name for name, reflex in found.items() if reflex} == {"CAD L-corner", "L-bracket"}
+    # the leg soup, one face in three wound the other way, has edges that read as folded
+    # back where the outward vote got a face wrong; they are left out as inconsistent
+    v, f = procedural.CAD_PARTS["CAD L-corner"]()
+    v, f, _ = registration.clean_mesh(v, f)
+    box = obb.fit_obb(v)
+    normals = registration.outward_normals(v - box.center, f, (box.rotation, box.size))
+    assert not registration._has_reflex_edge(v, f, normals, angle=95.0)  # the inner corner is 90 degrees
+
+
+def test_eroded_profile_puts_the_l_arm_top_between_its_slabs():
+    # the arm's top face (y = 0.04 of the 0.3 leg) lies on a slab boundary at 240 slabs
+    # (4/30 of the height): all its samples fell into the leg's first slab, so the arm came
+    # out a slab (1.25 mm) higher than it is; eroded, the leg above it is the leg's width
+    from acapkit.sample import sample_surface
+
+    v, f = procedural.l_bracket()
+    centre = np.array([0.125, 0.15, 0.025])
+    samples = sample_surface(v - centre, f, 20000, 0)
+    level = registration._level(30)
+    size = np.array([0.25, 0.3, 0.05])
+    widths = {}
+    for erode in (0, 1):
+        place = registration._profile_placement(samples, np.eye(3), size, 1, erode=erode)
+        x = place(level.vertices) + centre
+        above = (x[:, 1] > 0.0407) & (x[:, 1] < 0.05)  # above the slab centre over the arm
+        widths[erode] = x[above, 0].max()
+    assert widths[0] > 0.1 and widths[1] < 0.041, widths
+    # the profile runs sideways along the arm's top: its arc is the height and the step
+    assert place.arc == pytest.approx((0.3 + 0.21) / 0.3, rel=0.02)
 
 
 def test_sharp_edge_points_lie_on_a_box_edges_only():
