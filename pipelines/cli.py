@@ -34,8 +34,8 @@ WRITE_FAILED = 74
               "(pymeshlab, GPL: pip install 'acapkit[remesh]'); about a second more per part.")
 @click.option("--acap-encoding", type=click.Choice(ACAP_ENCODINGS), default="bounded", show_default=True,
               help="bounded: the authors' one-ring fits, corrected where needed to decode back within 2.5e-3 of "
-              "each part's diagonal, unless that would reflect a gradient (SynChair's seats keep their fits: "
-              "1e-2); reference: the fits alone, as the authors' released features (off by up to an edge length "
+              "each part's diagonal (as far as that reflects no gradient; the summary lists parts over 5e-3); "
+              "reference: the fits alone, as the authors' released features (off by up to an edge length "
               "at sharp creases); exact: corrected to decode back to 1e-12, which models fit closer on their "
               "training shapes but generalised worse in one SynChair run (docs/benchmarks.md). A correction "
               "costs 0.05-0.2 s a part.")
