@@ -151,23 +151,9 @@ class ACAPReference:
         some creases. Where the system cannot be solved (a gradient of rank below 3),
         ``T`` comes back unchanged: the round trip then shows what the fits carry.
         """
-        weight = np.ones(len(self.vertices))
-        best, fewest = None, None
-        for _ in range(reweights + 1):
-            try:
-                E = self._closing_correction(deformed, T, weight)
-            except ValueError:  # the system is not positive definite (a gradient of rank < 3)
-                break
-            if not np.isfinite(E).all():
-                break
-            kept = _det((np.eye(3) + E).reshape(-1, 9).T)
-            turned = int((kept <= 0).sum())
-            if fewest is None or turned < fewest:
-                best, fewest = E, turned
-            if turned == 0:
-                break
-            weight[kept <= 0.2] *= 10.0
-        return T if best is None else T + best @ T
+        tries = self._reweighted_corrections(deformed, T, reweights)
+        best = min(tries, key=lambda e_turned: e_turned[1].sum(), default=None)  # the first of the fewest
+        return T if best is None else T + best[0] @ T
 
     def bounded_gradients(self, deformed, T, tolerance=ROUND_TRIP_TOLERANCE, reweights=4):
         """``T`` corrected just far enough that decoding it lies within ``tolerance`` of
@@ -196,26 +182,42 @@ class ACAPReference:
             return T
         fraction = 1.0 - 1.0 / scale
         positive = _det(T.reshape(-1, 9).T) > 0
+        E = None
+        for E, turned in self._reweighted_corrections(deformed, T, reweights, fraction, positive):
+            if not turned.any():
+                return T + E @ T
+        if E is None:  # the system cannot be solved
+            return T
+        low, high = 0.0, 1.0  # every try turns one: the largest share of the last that turns none
+        for _ in range(10):
+            mid = 0.5 * (low + high)
+            turns = (positive & (_det((np.eye(3) + mid * E).reshape(-1, 9).T) <= 0)).any()
+            low, high = (low, mid) if turns else (mid, high)
+        return T + low * E @ T
+
+    def _reweighted_corrections(self, deformed, T, reweights, fraction=1.0, where=None):
+        """The tries of :meth:`closed_gradients` and :meth:`bounded_gradients`: pairs of
+        ``fraction`` times the relative correction of :meth:`_closing_correction` ``(n, 3,
+        3)`` and the ``(n,)`` mask of the gradients (among ``where``, default all) it turns
+        inside out, ``det(I + E_i) <= 0``. After a try that turns one, the weights of the
+        vertices (among ``where``) with ``det(I + E_i) <= 0.2`` grow tenfold for the next,
+        at most ``reweights`` times; none once a try turns none, or where the system
+        cannot be solved (a gradient of rank below 3)."""
+        where = np.ones(len(self.vertices), dtype=bool) if where is None else where
         weight = np.ones(len(self.vertices))
         for _ in range(reweights + 1):
             try:
                 E = fraction * self._closing_correction(deformed, T, weight)
-            except ValueError:  # the system is not positive definite (a gradient of rank < 3)
-                break
+            except ValueError:  # the system is not positive definite
+                return
             if not np.isfinite(E).all():
-                break
+                return
             kept = _det((np.eye(3) + E).reshape(-1, 9).T)
-            if not (positive & (kept <= 0)).any():
-                return T + E @ T
-            weight[positive & (kept <= 0.2)] *= 10.0
-        else:  # every try turns one: the largest share of the last that turns none
-            low, high = 0.0, 1.0
-            for _ in range(10):
-                mid = 0.5 * (low + high)
-                turns = (positive & (_det((np.eye(3) + mid * E).reshape(-1, 9).T) <= 0)).any()
-                low, high = (low, mid) if turns else (mid, high)
-            return T + low * E @ T
-        return T
+            turned = where & (kept <= 0)
+            yield E, turned
+            if not turned.any():
+                return
+            weight[where & (kept <= 0.2)] *= 10.0
 
     def round_trip_of_gradients(self, deformed, T):
         """Vertex distances ``(n,)`` between ``deformed`` and the decode of gradients ``T``

@@ -108,7 +108,7 @@ def round_section(points, radius, axis=1, half_extents=None):
     ws = {c: ((1 + c * s) / 2)[:, None] for c in (-1, 1)}  # linear weights towards each side
     wt = {c: ((1 + c * t) / 2)[:, None] for c in (-1, 1)}
     blend = sum(ws[c] * outline(c * one, t) + wt[c] * outline(s, c * one) for c in (-1, 1))
-    blend -= sum(ws[i] * wt[j] * outline(i * one, j * one) for i in (-1, 1) for j in (-1, 1))
+    blend -= sum(ws[i] * wt[j] * outline(np.array([i]), np.array([j])) for i in (-1, 1) for j in (-1, 1))
     p[:, u], p[:, v] = blend.T
     return p
 
