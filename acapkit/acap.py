@@ -23,6 +23,7 @@ matrix of the rotation and ``S`` the symmetric stretch of the polar decompositio
 import atexit
 import functools
 import hashlib
+import math
 import weakref
 
 import numpy as np
@@ -696,7 +697,8 @@ _SPREAD = np.array([0, 1, 2, 3, 4, 5, 7, 8, 11])
 def work_dtype(dtype):
     """The precision :func:`decode` computes ``T = R S`` and the right-hand sides in:
     float32 for float32 and narrower floats (the features' own precision, about 1e-7;
-    float32 ``sin`` and ``cos`` are 5x faster than float64's), float64 otherwise."""
+    numpy vectorises float32 ``sin`` and ``cos``, 15x faster than float64's), float64
+    otherwise."""
     dtype = np.dtype(dtype)
     return np.dtype(np.float32) if dtype.kind == "f" and dtype.itemsize <= 4 else np.dtype(np.float64)
 
@@ -736,33 +738,14 @@ def _rotation_entries(channels):
     """Rodrigues' rotations ``exp(K)`` of channels-first features: ``(c, ...) -> (3, 3, ...)``
     (channels 0-2 read: K01, K02, K12; float32 or float64).
 
-    ``R = cos(t) I + sin(t)/t [w]x + (1 - cos t)/t^2 w w^T``, written with the half angle
-    (``sin t = 2 s c``, ``1 - cos t = 2 s^2``, ``s, c = sin, cos(t/2)``), which has no
-    cancellation at small angles and needs no branch: at ``t = 0`` both coefficients
-    multiply ``w = 0``. Entry by entry on whole arrays (several times faster than batched
-    3x3 products); the product with ``S`` is one ``einsum`` (3x faster than its 45
-    elementwise operations).
+    ``R = cos(t) I + sin(t)/t [w]x + (1 - cos t)/t^2 w w^T`` (coefficients from
+    :func:`_rodrigues_coefficients`), entry by entry on whole arrays (several times faster
+    than batched 3x3 products); the product with ``S`` is one ``einsum`` (3x faster than
+    its 45 elementwise operations).
     """
     dtype = channels.dtype
-    one = dtype.type(1.0)
     k0, k1, k2 = channels[0], channels[1], channels[2]  # K01 = -w_z, K02 = w_y, K12 = -w_x
-    t = k0 * k0
-    t += k1 * k1
-    t += k2 * k2
-    np.sqrt(t, out=t)
-    h = t * dtype.type(0.5)
-    s = np.sin(h)
-    cos_h = np.cos(h, out=h)
-    inv_t = np.add(t, np.finfo(dtype).tiny, out=t)  # t unchanged unless t = 0 (3x cheaper than a maximum)
-    np.divide(one, inv_t, out=inv_t)
-    st = np.multiply(s, inv_t, out=inv_t)  # sin(t/2) / t
-    a = st * cos_h
-    a += a  # sin(t) / t
-    b = st * st
-    b += b  # (1 - cos t) / t^2
-    c = np.multiply(s, s, out=s)
-    c *= dtype.type(-2.0)
-    c += one  # cos t
+    a, b, c = _rodrigues_coefficients(k0, k1, k2)
     # R = c I + b w w^T + a K, entry by entry (w_x w_y = -K12 K02, w_x w_z = K12 K01,
     # w_y w_z = -K02 K01; w_x^2 = K12^2, ...)
     R = np.empty((3, 3) + k0.shape, dtype)
@@ -782,6 +765,68 @@ def _rotation_entries(channels):
         np.add(m, ak, out=R[i, j])
         m -= ak
     return R
+
+
+#: Taylor coefficients, in ``h^2``, of ``sin(h)/h`` and ``cos(h)``: for ``h^2 <=``
+#: :data:`_TAYLOR_HALF_ANGLE2` (rotations up to 3.16 rad, past the log map's pi) the first
+#: omitted terms are below 1e-18, so the sums are exact to float64 rounding.
+_SINC_TAYLOR = tuple((-1) ** i / math.factorial(2 * i + 1) for i in range(11))
+_COS_TAYLOR = tuple((-1) ** i / math.factorial(2 * i) for i in range(12))
+_TAYLOR_HALF_ANGLE2 = 2.5
+
+
+def _rodrigues_coefficients(k0, k1, k2):
+    """``sin(t)/t``, ``(1 - cos t)/t^2`` and ``cos t`` of the angles ``t = |(k0, k1, k2)|``.
+
+    Written with the half angle ``h = t/2`` (``sin t / t = (sin h / h) cos h``,
+    ``(1 - cos t)/t^2 = (sin h / h)^2 / 2``), which has no cancellation at small angles and
+    no branch at ``t = 0``. In float64, where every angle is at most 3.16 rad (what
+    :func:`encode` writes: the log map's angles are at most pi), the two half-angle
+    functions are Taylor polynomials in ``h^2`` (45 multiplies and adds, 2.5x faster than
+    float64 ``sin`` and ``cos``, which numpy does not vectorise); otherwise (float32, whose
+    ``sin`` and ``cos`` are vectorised, or larger angles) ``sin`` and ``cos`` of ``h``.
+    Returns new arrays of the inputs' dtype.
+    """
+    dtype = k0.dtype
+    t2 = k0 * k0
+    t2 += k1 * k1
+    t2 += k2 * k2
+    if dtype == np.float64 and t2.max(initial=0.0) <= 4.0 * _TAYLOR_HALF_ANGLE2:  # NaN fails
+        h2 = t2 * 0.25
+        sinc_h = _horner(h2, _SINC_TAYLOR)
+        cos_h = _horner(h2, _COS_TAYLOR)
+        a = np.multiply(sinc_h, cos_h, out=cos_h)  # sin(t) / t
+        b = np.multiply(sinc_h, sinc_h, out=sinc_h)
+        b *= 0.5  # (1 - cos t) / t^2
+        c = np.multiply(t2, b, out=h2)
+        np.subtract(1.0, c, out=c)  # cos t
+        return a, b, c
+    one = dtype.type(1.0)
+    t = np.sqrt(t2, out=t2)
+    h = t * dtype.type(0.5)
+    s = np.sin(h)
+    cos_h = np.cos(h, out=h)
+    inv_t = np.add(t, np.finfo(dtype).tiny, out=t)  # t unchanged unless t = 0 (3x cheaper than a maximum)
+    np.divide(one, inv_t, out=inv_t)
+    st = np.multiply(s, inv_t, out=inv_t)  # sin(t/2) / t
+    a = st * cos_h
+    a += a  # sin(t) / t
+    b = st * st
+    b += b  # (1 - cos t) / t^2
+    c = np.multiply(s, s, out=s)
+    c *= dtype.type(-2.0)
+    c += one  # cos t
+    return a, b, c
+
+
+def _horner(x, coefficients):
+    """``sum_i coefficients[i] x^i`` elementwise, in a new array (Horner's rule, in place)."""
+    p = np.multiply(x, coefficients[-1])
+    p += coefficients[-2]
+    for c in coefficients[-3::-1]:
+        p *= x
+        p += c
+    return p
 
 
 def polar(T, tol=1e-13, max_iter=30):
@@ -909,7 +954,7 @@ def decode(features, reference=None, center=None, chunk=4, check_finite=True):
     features : (n, 9) or (k, n, 9) float
       One part or a batch of parts on the same reference mesh. float32 (or float16)
       features are decoded with ``T = R S`` and the right-hand sides in float32 (within
-      1e-7 of the diagonal of their float64 decode, the features' own precision; 1.4x
+      1e-7 of the diagonal of their float64 decode, the features' own precision; 1.3x
       faster), float64 ones in float64; the solve and the result are float64.
     reference : Template, ACAPReference or (vertices, faces), optional
       The mesh the features are relative to; default the template box.

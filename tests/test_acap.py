@@ -264,6 +264,21 @@ def test_rotations_at_zero_and_near_pi_match_rodrigues(rng):
     assert np.abs(got - Rotation.from_rotvec(omega).as_matrix()).max() < 1e-14
 
 
+@pytest.mark.parametrize("largest", [3.16, 7.0, np.nan])
+def test_taylor_and_trig_rotations_match_rodrigues(rng, largest):
+    """float64 angles up to 3.16 take the Taylor polynomials, a batch with a larger angle
+    (or a NaN) takes sin and cos: both give Rodrigues' rotations to float64 rounding."""
+    axes = rng.normal(size=(2000, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([[0.0, 1e-12, 1e-5, np.pi / 2, np.pi, 3.16], rng.uniform(0, 3.16, 1993), [largest]])
+    omega = axes * angles[:, None]
+    f = acap.pack_features(omega, np.broadcast_to(np.eye(3), (len(omega), 3, 3)))
+    got = acap.deformation_from_features(f)
+    finite = np.isfinite(angles)
+    assert np.abs(got[finite] - Rotation.from_rotvec(omega[finite]).as_matrix()).max() < 4e-15
+    assert np.isnan(got[~finite]).all()
+
+
 def test_any_reference_mesh_round_trips(rng):
     v, f = box_mesh(segments=4, half_extent=1.0)
     v = v + rng.normal(scale=0.02, size=v.shape)  # irregular triangles, negative cotangents
