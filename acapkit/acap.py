@@ -780,12 +780,13 @@ def _rodrigues_coefficients(k0, k1, k2):
 
     Written with the half angle ``h = t/2`` (``sin t / t = (sin h / h) cos h``,
     ``(1 - cos t)/t^2 = (sin h / h)^2 / 2``), which has no cancellation at small angles and
-    no branch at ``t = 0``. In float64, where every angle is at most 3.16 rad (what
-    :func:`encode` writes: the log map's angles are at most pi), the two half-angle
-    functions are Taylor polynomials in ``h^2`` (45 multiplies and adds, 2.5x faster than
-    float64 ``sin`` and ``cos``, which numpy does not vectorise); otherwise (float32, whose
-    ``sin`` and ``cos`` are vectorised, or larger angles) ``sin`` and ``cos`` of ``h``.
-    Returns new arrays of the inputs' dtype.
+    no branch at ``t = 0``. In float64, where every angle is at most 3.16 rad (the log
+    map's angles are at most pi; :func:`consistent_log` moves them past it only across
+    large twists), the two half-angle functions are Taylor polynomials in ``h^2`` (48
+    multiplies and adds: the rotations 1.8x faster than with float64 ``sin`` and ``cos``,
+    which numpy does not vectorise); otherwise (float32, whose ``sin`` and ``cos`` are
+    vectorised, or larger angles) ``sin`` and ``cos`` of ``h``. Returns new arrays of the
+    inputs' dtype.
     """
     dtype = k0.dtype
     t2 = k0 * k0

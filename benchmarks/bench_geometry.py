@@ -11,6 +11,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import resource  # noqa: E402
 import time  # noqa: E402
 import tracemalloc  # noqa: E402
 
@@ -32,19 +33,24 @@ def best_of(fn, repeat=20):
 
 
 def timed(fn):
-    """``(cpu seconds, wall seconds)`` of one call after a warm-up on the first parts.
+    """``(cpu seconds, wall seconds, kernel seconds)`` of one call.
 
-    CPU time of this process is the figure to read on a shared machine: other processes'
-    load stretches the wall time but not it (cache contention still shows)."""
-    cpu, wall = time.process_time(), time.perf_counter()
+    CPU time of this process (user and kernel) is the figure to read on a shared machine:
+    other processes' load stretches the wall time but not it (cache contention still
+    shows). The kernel share is mostly first-touch page faults of fresh large arrays,
+    which on the development VM cost up to 0.3 s per 130 MB where the host took the freed pages back
+    (virtio-balloon free page reporting)."""
+    before, wall = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
     fn()
-    return time.process_time() - cpu, time.perf_counter() - wall
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    kernel = after.ru_stime - before.ru_stime
+    return after.ru_utime - before.ru_utime + kernel, time.perf_counter() - wall, kernel
 
 
 def interleaved(fns, rounds):
-    """Best ``(cpu, wall)`` of each function over ``rounds`` rounds that call them in turn
+    """Best ``(cpu, wall, kernel)`` of each function over ``rounds`` rounds that call them in turn
     (a baseline and the new code see the same load)."""
-    best = [(np.inf, np.inf)] * len(fns)
+    best = [(np.inf, np.inf, np.inf)] * len(fns)
     for _ in range(rounds):
         for i, fn in enumerate(fns):
             best[i] = min(best[i], timed(fn))
@@ -164,7 +170,7 @@ def encode_per_vertex(reference, faces, deformed):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--parts", type=int, default=1000, help="parts in the batched decode")
-    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of each batched decode")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds of each batched decode")
     args = parser.parse_args()
 
     print("== template caches (one-time, per process)")
@@ -222,17 +228,27 @@ def main():
     print(f"  one pair of triangular solves (3 right-hand sides): SuperLU {t_floor * 1e3:.2f} ms, "
           f"Cholesky {t_chol * 1e3:.2f} ms -> decode / Cholesky solve = {t_dec / t_chol:.2f}")  # fmt: skip
 
-    print(f"== batched decode of {args.parts} parts (CPU seconds of this process, wall in brackets; "
+    print(f"== batched decode of {args.parts} parts (CPU seconds of this process, wall and kernel seconds in brackets; "
           f"best of {args.rounds} rounds, new and baseline interleaved)")  # fmt: skip
     batch = np.repeat(features[None], args.parts, axis=0)
     batch[:, :, :3] *= np.linspace(0.2, 1.0, args.parts)[:, None, None]  # distinct parts
     batch = batch.astype(np.float32)  # as stored in shards
     batch64 = batch.astype(np.float64)
+    # baseline: one vertex of every part turned 3.2 rad, past the Taylor polynomials' 3.16,
+    # sends every chunk through float64 sin and cos (the decode before they came in)
+    batch64_trig = batch64.copy()
+    batch64_trig[:, 0, :3] = [3.2, 0.0, 0.0]
     diag = np.linalg.norm(np.ptp(part, axis=0))
-    (t_np, w_np), (t_before, w_before), (t_np64, w_np64) = interleaved(
-        [lambda: acap.decode(batch), lambda: decode_numpy_before(ref, batch), lambda: acap.decode(batch64)], args.rounds
+    f32, before, f64, trig = interleaved(
+        [
+            lambda: acap.decode(batch),
+            lambda: decode_numpy_before(ref, batch),
+            lambda: acap.decode(batch64),
+            lambda: acap.decode(batch64_trig),
+        ],
+        args.rounds,
     )
-    t_old, w_old = timed(lambda: decode_superlu(ref, batch))
+    superlu = timed(lambda: decode_superlu(ref, batch))
     same = np.abs(acap.decode(batch[:16]) - decode_numpy_before(ref, batch[:16])).max() / diag
     same64 = np.abs(acap.decode(batch64[:16]) - decode_numpy_before(ref, batch64[:16])).max() / diag
     same_lu = np.abs(acap.decode(batch64[:16]) - decode_superlu(ref, batch[:16])).max() / diag
@@ -245,16 +261,19 @@ def main():
     operators = sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes
                     for m in (ref.rhs_by_vertex_as(np.float32), ref.rhs_by_vertex_as(np.float64)))  # fmt: skip
 
-    def per_part(t, w):
-        return f"{t / args.parts * 1e3:.3f} ms/part ({w / args.parts * 1e3:.3f})"
+    def per_part(timing):
+        cpu, wall, kernel = (x / args.parts * 1e3 for x in timing)
+        return f"{cpu:.3f} ms/part ({wall:.3f}; kernel {kernel:.3f})"
 
-    print(f"  numpy float32        {per_part(t_np, w_np)}   (target <= 0.7) T = R S and the right-hand sides in "
+    print(f"  numpy float32        {per_part(f32)}   (target <= 0.7) T = R S and the right-hand sides in "
           f"float32, the solve in float64; {same:.1e} of the diagonal from the float64 decode")  # fmt: skip
-    print(f"  numpy float32 before {per_part(t_before, w_before)}   baseline: float64 throughout, parts outermost, "
-          f"T transposed for the 24k-entry rhs_blocks; ratio {t_before / t_np:.2f}")  # fmt: skip
-    print(f"  numpy float64        {per_part(t_np64, w_np64)}   float64 features: float64 throughout, "
-          f"same result as before to {same64:.1e} of the diagonal; ratio to before {t_before / t_np64:.2f}")  # fmt: skip
-    print(f"  numpy, SuperLU       {per_part(t_old, w_old)}   older baseline: float64 T, the 340k-entry rhs "
+    print(f"  numpy float32 before {per_part(before)}   baseline: float64 throughout, parts outermost, "
+          f"T transposed for the 24k-entry rhs_blocks; ratio {before[0] / f32[0]:.2f}")  # fmt: skip
+    print(f"  numpy float64        {per_part(f64)}   float64 features: float64 throughout, "
+          f"same result as before to {same64:.1e} of the diagonal; ratio to before {before[0] / f64[0]:.2f}")  # fmt: skip
+    print(f"  numpy float64 trig   {per_part(trig)}   baseline: the same with one vertex per part "
+          f"at 3.2 rad, so float64 sin and cos, not the Taylor polynomials; ratio {trig[0] / f64[0]:.2f}")  # fmt: skip
+    print(f"  numpy, SuperLU       {per_part(superlu)}   older baseline: float64 T, the 340k-entry rhs "
           f"operator and SuperLU 4-column solves; same result to {same_lu:.1e}")  # fmt: skip
     t_solve = best_of(lambda: ref.solve_pinned(rhs_batch, out=out_batch), repeat=5) / 4
     print(f"  floor: the Cholesky solve of 4 parts' 12 columns {t_solve * 1e3:.3f} ms/part (wall, best of 5)")
@@ -271,15 +290,15 @@ def main():
         for dtype in (torch.float32, torch.float64):
             x = torch.tensor(batch, dtype=dtype)
             with torch.no_grad():
-                (t_torch, w_torch), (t_tb, w_tb) = interleaved(
+                new, old = interleaved(
                     [lambda x=x: decoder(x), lambda x=x: decode_torch_before(decoder, x)], args.rounds
                 )
                 same = (decoder(x[:16]) - decode_torch_before(decoder, x[:16])).abs().max().item() / diag
             name = str(dtype)[6:]
-            print(f"  torch {name:7s}        {per_part(t_torch, w_torch)}   CPU, all {args.parts} in one call "
+            print(f"  torch {name:7s}        {per_part(new)}   CPU, all {args.parts} in one call "
                   "(acapkit's numpy decode, no gradient)")  # fmt: skip
-            print(f"  torch {name:7s} before {per_part(t_tb, w_tb)}   baseline: chunks of {decoder.chunk}, numpy T, "
-                  f"torch product, solve and re-centring; same result to {same:.1e} of the diagonal; ratio {t_tb / t_torch:.2f}")  # fmt: skip
+            print(f"  torch {name:7s} before {per_part(old)}   baseline: chunks of {decoder.chunk}, numpy T, "
+                  f"torch product, solve and re-centring; same result to {same:.1e} of the diagonal; ratio {old[0] / new[0]:.2f}")  # fmt: skip
     except ImportError:
         print("  torch  not installed")
 
