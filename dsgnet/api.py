@@ -13,7 +13,8 @@ import numpy as np
 import torch
 
 from dsgnet.apps import ShapeGeometry, decoded_geometry, stored_geometry, write_shape
-from dsgnet.runs import LoadedRun, load_run, seeded_normal
+from dsgnet.prior import prior_codes
+from dsgnet.runs import LoadedRun, load_run
 
 __all__ = ["LoadedRun", "ShapeGeometry", "decode", "generate", "interpolate", "load_run", "mix", "reconstruct",
            "save", "stored"]  # fmt: skip
@@ -35,10 +36,12 @@ def reconstruct(run: LoadedRun, shape_ids: Sequence[str]) -> list[ShapeGeometry]
     return decode(run, z_s, z_g)
 
 
-def generate(run: LoadedRun, n: int, seed: int = 0) -> list[ShapeGeometry]:
-    """``n`` new shapes, ``z_s, z_g ~ N(0, I)`` from a seeded generator."""
-    z = seeded_normal(2 * n, run.model.config.latent, seed).to(run.device)
-    return decode(run, z[:n], z[n:])
+def generate(run: LoadedRun, n: int, seed: int = 0, prior: str = "standard") -> list[ShapeGeometry]:
+    """``n`` new shapes, their codes drawn from a seeded generator under ``prior``:
+    ``"standard"`` (``N(0, I)``, the paper's) or ``"fitted"`` (a Gaussian fitted to the
+    training shapes' codes, :mod:`dsgnet.prior`)."""
+    z_s, z_g = prior_codes(run, n, seed, prior)
+    return decode(run, z_s, z_g)
 
 
 def mix(run: LoadedRun, structure: str, geometry: str) -> ShapeGeometry:

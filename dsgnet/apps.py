@@ -32,6 +32,7 @@ from acapkit.render import label_color, render_grid
 from acapkit.shard_export import decode_shape, safe_name, write_mesh
 from acapkit.template import box_mesh, get_template
 from dsgnet.data import EDGE_TYPES
+from dsgnet.prior import prior_codes, space_codes
 from dsgnet.runs import seeded_normal
 
 MODES = ("joint", "structure", "geometry")
@@ -105,12 +106,11 @@ def plan_reconstruct(run, shape_ids):
     return Plan("reconstruct", items, 2 * min(len(shape_ids), 3), {"shape_ids": list(shape_ids)})
 
 
-def plan_generate(run, n, seed=0):
-    """``n`` shapes with ``z_s, z_g ~ N(0, I)``."""
-    latent = run.model.config.latent
-    z = seeded_normal(2 * n, latent, seed)
-    items = [Item(f"sample_{k:03d}", f"sample {k}", z_s=z[k], z_g=z[n + k]) for k in range(n)]
-    return Plan("generate", items, int(np.ceil(np.sqrt(n))), {"n": n, "seed": seed})
+def plan_generate(run, n, seed=0, prior="standard"):
+    """``n`` shapes with codes from ``prior`` (:mod:`dsgnet.prior`: ``N(0, I)`` or fitted)."""
+    z_s, z_g = prior_codes(run, n, seed, prior)
+    items = [Item(f"sample_{k:03d}", f"sample {k}", z_s=z_s[k], z_g=z_g[k]) for k in range(n)]
+    return Plan("generate", items, int(np.ceil(np.sqrt(n))), {"n": n, "seed": seed, "prior": prior})
 
 
 def plan_interpolate(run, a, b, mode="joint", steps=5):
@@ -163,19 +163,19 @@ def plan_mix(run, structure, geometry):
     return Plan("mix", items, len(items), {"structure": structure, "geometry": geometry})
 
 
-def plan_explore(run, a, fix="structure", n=6, seed=0):
-    """Keep one of A's codes and sample the other ``n`` times from ``N(0, I)``."""
+def plan_explore(run, a, fix="structure", n=6, seed=0, prior="standard"):
+    """Keep one of A's codes and sample the other ``n`` times from ``prior``."""
     if fix not in ("structure", "geometry"):
         raise InputError("--fix", f"must be 'structure' or 'geometry', got {fix!r}")
     z_s, z_g = run.encode([a])
-    z = seeded_normal(n, run.model.config.latent, seed)
+    other = "geometry" if fix == "structure" else "structure"
+    z = space_codes(run, other, seeded_normal(n, run.model.config.latent, seed), prior)
     items = [Item("input", f"{a} (input)", "input", shape_id=a),
              Item("recon", f"{a} reconstructed", z_s=z_s[0], z_g=z_g[0])]  # fmt: skip
-    other = "geometry" if fix == "structure" else "structure"
     for k in range(n):
         zs, zg = (z_s[0], z[k]) if fix == "structure" else (z[k], z_g[0])
         items.append(Item(f"sample_{k:03d}", f"{fix} of A, {other} {k}", z_s=zs, z_g=zg))
-    return Plan("explore", items, min(len(items), 4), {"a": a, "fix": fix, "n": n, "seed": seed})
+    return Plan("explore", items, min(len(items), 4), {"a": a, "fix": fix, "n": n, "seed": seed, "prior": prior})
 
 
 # -- geometry of decoded, stored and ground-truth shapes ------------------------------------

@@ -46,6 +46,18 @@ def app_options(fn):
     return fn
 
 
+#: --prior: where generated codes come from (dsgnet.prior.PRIORS, which imports torch).
+prior_option = click.option(
+    "--prior",
+    type=click.Choice(["standard", "fitted"]),
+    default="standard",
+    show_default=True,
+    help="standard: z ~ N(0, I), the paper's; fitted: the Gaussian with the mean and covariance of the "
+    "training shapes' codes (encodes up to 1000 of them first, a few seconds), which keeps the draws "
+    "near codes the decoder knows when training was short.",
+)
+
+
 def _fail_cleanly(fn):
     """Turn InputError into one line and exit 1."""
 
@@ -117,18 +129,19 @@ def reconstruct(run, shape_ids, **opts):
     _run_plan(lambda r: apps.plan_reconstruct(r, list(shape_ids)), run, **opts)
 
 
-@main.command(help="Generate new shapes from z_s, z_g ~ N(0, I).\n" + COMMON_HELP)
+@main.command(help="Generate new shapes, their codes z_s, z_g drawn from --prior.\n" + COMMON_HELP)
 @click.argument("run", type=click.Path())
 @click.option("--n", "n", default=8, show_default=True, help="Number of shapes.")
 @click.option("--seed", default=0, show_default=True, help="Seeds the codes (the same seed, the same shapes).")
+@prior_option
 @app_options
 @_fail_cleanly
-def generate(run, n, seed, **opts):
+def generate(run, n, seed, prior, **opts):
     from dsgnet import apps
 
     if n < 1:
         raise click.ClickException(f"--n: need at least 1 shape, got {n}")
-    _run_plan(lambda r: apps.plan_generate(r, n, seed), run, **opts)
+    _run_plan(lambda r: apps.plan_generate(r, n, seed, prior), run, **opts)
 
 
 @main.command(help="Interpolate from A to B: both codes (joint), or one code with the other kept at A's.\n"
@@ -179,7 +192,7 @@ def mix(run, a, b, **opts):
     _run_plan(lambda r: apps.plan_mix(r, a, b), run, **opts)
 
 
-@main.command(help="Keep one of A's codes and sample the other from N(0, I).\n" + COMMON_HELP)
+@main.command(help="Keep one of A's codes and sample the other from --prior.\n" + COMMON_HELP)
 @click.argument("run", type=click.Path())
 @click.argument("a")
 @click.option(
@@ -191,12 +204,13 @@ def mix(run, a, b, **opts):
 )
 @click.option("--n", "n", default=6, show_default=True, help="Samples of the other code.")
 @click.option("--seed", default=0, show_default=True)
+@prior_option
 @app_options
 @_fail_cleanly
-def explore(run, a, fix, n, seed, **opts):
+def explore(run, a, fix, n, seed, prior, **opts):
     from dsgnet import apps
 
-    _run_plan(lambda r: apps.plan_explore(r, a, fix, n, seed), run, **opts)
+    _run_plan(lambda r: apps.plan_explore(r, a, fix, n, seed, prior), run, **opts)
 
 
 @main.command()
@@ -226,6 +240,7 @@ def explore(run, a, fix, n, seed, **opts):
     help="The shapes: pairs, shapes to reconstruct, or generation's references.",
 )
 @click.option("--seed", default=0, show_default=True, help="Seeds the pairs / the samples.")
+@prior_option
 @click.option("--synchair-seed", default=0, show_default=True, help="The seed the SynChair set was generated with.")
 @click.option("--max-parts", default=64, show_default=True, help="Stop growing a decoded tree at this many leaves.")
 @click.option("--max-depth", default=6, show_default=True, help="Decoded nodes at this depth are leaves.")
@@ -242,8 +257,8 @@ def explore(run, a, fix, n, seed, **opts):
 @click.option("--threads", default=0, help="Torch CPU threads (0: torch's default).")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing; still writes the JSON.")
 @_fail_cleanly
-def evaluate(runs, benchmark, pairs, n, points, no_emd, split, seed, synchair_seed, max_parts, max_depth, workers, out,
-             shards, device, threads, quiet):  # fmt: skip
+def evaluate(runs, benchmark, pairs, n, points, no_emd, split, seed, prior, synchair_seed, max_parts, max_depth,
+             workers, out, shards, device, threads, quiet):  # fmt: skip
     """Benchmark one or more runs (one table row each: the ablations side by side).
 
     Shapes are compared on --points points sampled uniformly by area on their part
@@ -270,10 +285,11 @@ def evaluate(runs, benchmark, pairs, n, points, no_emd, split, seed, synchair_se
         elif benchmark == "reconstruction":
             res = ev.evaluate_reconstruction(run, n, points, not no_emd, limits, split, workers)
         else:
-            res = ev.evaluate_generation(run, n or 1000, points, seed, limits, workers, split)
+            res = ev.evaluate_generation(run, n or 1000, points, seed, limits, workers, split, prior=prior)
         results.append(res)
     out = out or f"evaluate-{benchmark}.json"
-    settings = {"split": split, "pairs": pairs, "n": n, "seed": seed, "synchair_seed": synchair_seed, "emd": not no_emd,
+    settings = {"split": split, "pairs": pairs, "n": n, "seed": seed, "prior": prior, "synchair_seed": synchair_seed,
+                "emd": not no_emd,
                 "max_parts": max_parts, "max_depth": max_depth}  # fmt: skip
     text = json.dumps(ev.report(benchmark, results, points, settings), indent=1) + "\n"
     write_atomic(out, lambda fh: fh.write(text))

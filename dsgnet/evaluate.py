@@ -14,7 +14,8 @@ itself). Codes of stored shapes are their posterior means.
   output for A's structure and B's geometry; the tree with A's tree.
 - ``reconstruction`` (Table 1): decode each test shape's own codes; the ground truth is
   the stored registered part meshes (the shape as the network was given it).
-- ``generation``: ``n`` samples of ``z_s, z_g ~ N(0, I)`` against the test shapes:
+- ``generation``: ``n`` samples of ``z_s, z_g`` from the prior (``N(0, I)``, or the
+  Gaussian fitted to the training codes: :mod:`dsgnet.prior`) against the test shapes:
   coverage and quality (StructureNet's, lower is better) under CD and under HIS.
 
 A decode with no parts has no points: it is counted (``empty``) and left out of the means.
@@ -32,7 +33,7 @@ from acapkit.errors import InputError
 from acapkit.template import get_template
 from acapkit.treedist import tree_score
 from dsgnet.apps import decoded_geometry, synchair_pair, synchair_truth
-from dsgnet.runs import seeded_normal
+from dsgnet.prior import fit_prior, prior_codes
 
 BENCHMARKS = ("synchair-mix", "reconstruction", "generation")
 POINTS = 2048
@@ -242,12 +243,15 @@ def tree_coverage_quality(generated, references):
     return float(D.min(axis=1).mean()), float(D.min(axis=0).mean())
 
 
-def evaluate_generation(run, n=1000, points=POINTS, seed=0, limits=LIMITS, workers=2, split="test", progress=None):
-    """generation: ``n`` prior samples against the test shapes, coverage / quality under CD and HIS."""
+def evaluate_generation(run, n=1000, points=POINTS, seed=0, limits=LIMITS, workers=2, split="test", progress=None,
+                        prior="standard"):  # fmt: skip
+    """generation: ``n`` samples of ``prior`` against the test shapes, coverage / quality under CD and HIS."""
     t0 = time.perf_counter()
-    z = seeded_normal(2 * n, run.model.config.latent, seed)
-    geoms = _decode_in_chunks(run, z[:n], z[n:], limits, progress=progress)
-    t_decode = time.perf_counter() - t0
+    fitted = fit_prior(run) if prior == "fitted" else None
+    t_prior = time.perf_counter() - t0
+    z_s, z_g = prior_codes(run, n, seed, prior, fitted)
+    geoms = _decode_in_chunks(run, z_s, z_g, limits, progress=progress)
+    t_decode = time.perf_counter() - t0 - t_prior
     refs = split_ids(run, split)
     ref_points = [stored_points(run, sid, points, seed=k) for k, sid in enumerate(refs)]
     ref_trees = [run.shards.get(sid, features=False, vertices=False).tree for sid in refs]
@@ -262,7 +266,8 @@ def evaluate_generation(run, n=1000, points=POINTS, seed=0, limits=LIMITS, worke
     his_cov, his_qual = tree_coverage_quality([geoms[k].tree for k in keep], ref_trees)
     figures = {"coverage_cd": cq.coverage, "quality_cd": cq.quality, "coverage_fraction": cq.coverage_fraction,
                "coverage_his": his_cov, "quality_his": his_qual, "generated": n, "references": len(refs),
-               "empty": n - len(keep), "seconds_decode": t_decode, "seconds_cd": t_cd,
+               "empty": n - len(keep), "prior": prior, "seconds_prior": t_prior, "seconds_decode": t_decode,
+               "seconds_cd": t_cd,
                "seconds_his": time.perf_counter() - t2}  # fmt: skip
     shapes = [{"sample": k, "parts": g.n_parts} for k, g in enumerate(geoms)]
     return _result(run, figures, shapes, t0)
@@ -279,12 +284,12 @@ def table_rows(benchmark, results):
         return "-" if value is None else f"{value * scale:.{digits}f}"
 
     if benchmark == "generation":
-        header = ["run", "model", "n", "cov CD x1e-3", "qual CD x1e-3", "cov frac", "cov HIS", "qual HIS", "empty",
-                  "s"]  # fmt: skip
-        rows = [[r.run, r.switches, str(r.figures["generated"]), fmt(r.figures["coverage_cd"], CD_SCALE),
-                 fmt(r.figures["quality_cd"], CD_SCALE), fmt(r.figures["coverage_fraction"]),
-                 fmt(r.figures["coverage_his"]), fmt(r.figures["quality_his"]), str(r.figures["empty"]),
-                 f"{r.seconds:.0f}"] for r in results]  # fmt: skip
+        header = ["run", "model", "prior", "n", "cov CD x1e-3", "qual CD x1e-3", "cov frac", "cov HIS", "qual HIS",
+                  "empty", "s"]  # fmt: skip
+        rows = [[r.run, r.switches, r.figures.get("prior", "standard"), str(r.figures["generated"]),
+                 fmt(r.figures["coverage_cd"], CD_SCALE), fmt(r.figures["quality_cd"], CD_SCALE),
+                 fmt(r.figures["coverage_fraction"]), fmt(r.figures["coverage_his"]), fmt(r.figures["quality_his"]),
+                 str(r.figures["empty"]), f"{r.seconds:.0f}"] for r in results]  # fmt: skip
     else:
         header = ["run", "model", "step", "shapes", "CD x1e-3", "EMD x1e-2", "HIS", "empty", "s"]
         rows = [[r.run, r.switches, str(r.step), str(r.figures["count"]), fmt(r.figures["cd"], CD_SCALE),

@@ -414,6 +414,13 @@ class DSGNet(nn.Module):
         s_root, g_root = self.encode(batch)
         return self.struct_sampler.mean(s_root), self.geom_sampler.mean(g_root)
 
+    def encode_posteriors(self, batch):
+        """The codes' posteriors of a batch's shapes: ``(mu_s, logvar_s), (mu_g, logvar_g)``,
+        each ``(B, latent)``."""
+        s_root, g_root = self.encode(batch)
+        return tuple((sampler.mean(root), sampler.logvar(root))
+                     for sampler, root in ((self.struct_sampler, s_root), (self.geom_sampler, g_root)))  # fmt: skip
+
     def set_low_precision(self, enabled):
         """Training products of the part VAE's widest layers in bfloat16 (:class:`~dsgnet.modules.WideLinear`)."""
         for module in self.modules():

@@ -85,14 +85,21 @@ class LoadedRun:
         -------
         z_s, z_g : (n, latent) float tensors on ``device``
         """
+        (z_s, _), (z_g, _) = self.encode_posteriors(shape_ids, batch_size)
+        return z_s, z_g
+
+    @torch.no_grad()
+    def encode_posteriors(self, shape_ids, batch_size=16):
+        """The codes' posteriors of stored shapes: ``(mu_s, var_s), (mu_g, var_g)``, each
+        ``(n, latent)`` float tensors on ``device`` (means and per-coordinate variances)."""
         self.check_ids(shape_ids)
-        zs, zg = [], []
+        rows = []
         for lo in range(0, len(shape_ids), batch_size):
             batch = collate(self.items(shape_ids[lo : lo + batch_size]), None, device=self.device)
-            mu_s, mu_g = self.model.encode_means(batch)
-            zs.append(mu_s)
-            zg.append(mu_g)
-        return torch.cat(zs), torch.cat(zg)
+            (mu_s, logvar_s), (mu_g, logvar_g) = self.model.encode_posteriors(batch)
+            rows.append((mu_s, logvar_s.exp(), mu_g, logvar_g.exp()))
+        mu_s, var_s, mu_g, var_g = (torch.cat(column) for column in zip(*rows))
+        return (mu_s, var_s), (mu_g, var_g)
 
     def decode(self, z_s, z_g, max_parts=64, max_depth=6):
         """Decoded shapes (see :meth:`DSGNet.decode_trees`) for codes ``(n, latent)``."""

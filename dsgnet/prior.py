@@ -1,0 +1,123 @@
+"""Where new shapes' codes come from: the paper's ``N(0, I)``, or a Gaussian fitted to the
+training shapes' codes.
+
+A VAE trained for hours rather than the paper's days has codes that fill only part of
+``N(0, I)``: the latent normalisation gives every coordinate zero mean and unit variance
+over the training set, but the codes of a few hundred shapes lie near a subspace of their
+128 dimensions, so most standard-normal draws are unlike any code the decoder has seen
+(docs/applications.md measures what that does to generation). The **fitted** prior is the
+Gaussian with the mean and covariance of the aggregate posterior, the mixture of the
+training shapes' posteriors ``N(mu_i, diag(sigma_i^2))``: mean ``mean(mu_i)``, covariance
+``cov(mu_i) + mean(diag(sigma_i^2))`` (the covariance of the means, population-normalised,
+plus the mean posterior variance; positive definite). Structure and geometry codes are
+fitted and drawn independently, as the paper draws them.
+
+The same ``seed`` gives the same standard-normal draws under both priors (the fitted one
+maps them through its mean and Cholesky factor), so ``--prior`` changes only the map.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from acapkit.errors import InputError
+from dsgnet.runs import seeded_normal
+
+#: The choices of :func:`prior_codes` (``--prior``).
+PRIORS = ("standard", "fitted")
+#: Training shapes a fitted prior is estimated from at most (a seeded subset beyond it):
+#: enough for a 128-dimensional covariance, bounded time on the full SynChair (8100).
+MAX_FIT_SHAPES = 1000
+
+
+@dataclass
+class CodeGaussian:
+    """``N(mean, factor factor^T)`` over codes of one latent space.
+
+    Attributes
+    ----------
+    mean : (L,) float64
+    factor : (L, L) float64   lower-triangular Cholesky factor of the covariance
+    """
+
+    mean: np.ndarray
+    factor: np.ndarray
+
+    def map(self, normal):
+        """Standard-normal draws ``(n, L)`` (a tensor) -> draws of this Gaussian, float32."""
+        z = self.mean + normal.double().numpy() @ self.factor.T
+        return torch.as_tensor(z, dtype=torch.float32)
+
+
+@dataclass
+class FittedPrior:
+    """The structure and geometry Gaussians of a run's training codes (:func:`fit_prior`)."""
+
+    structure: CodeGaussian
+    geometry: CodeGaussian
+    n_shapes: int
+
+
+def fit_gaussian(means, variances):
+    """The Gaussian with the moments of a mixture of diagonal Gaussians.
+
+    Parameters
+    ----------
+    means, variances : (n, L) float   each component's mean and per-coordinate variance
+
+    Returns
+    -------
+    CodeGaussian   mean ``means.mean(0)``, covariance ``cov(means) + diag(variances.mean(0))``
+    """
+    means = np.asarray(means, dtype=np.float64)
+    variances = np.asarray(variances, dtype=np.float64)
+    if means.ndim != 2 or len(means) == 0 or means.shape != variances.shape:
+        raise ValueError(f"need (n, L) means and variances, got {means.shape} and {variances.shape}")
+    mean = means.mean(axis=0)
+    centred = means - mean
+    covariance = centred.T @ centred / len(means) + np.diag(variances.mean(axis=0))
+    return CodeGaussian(mean, np.linalg.cholesky(covariance))
+
+
+def fit_prior(run, split="train", max_shapes=MAX_FIT_SHAPES, seed=0):
+    """Fit the structure and geometry Gaussians to a split's codes (encoding every shape).
+
+    Parameters
+    ----------
+    run : LoadedRun
+    split : str        the shards' split to fit to (``"train"``, ``"val"``, ``"test"``, ``"all"``)
+    max_shapes : int   a seeded subset of this many where the split has more
+
+    Raises
+    ------
+    InputError   the split is empty
+    """
+    ids = list(run.shards.ids) if split == "all" else list(run.shards.split(split))
+    if not ids:
+        raise InputError(run.shards.folder, f"the {split!r} split is empty: no codes to fit a prior to")
+    if len(ids) > max_shapes:
+        ids = [ids[k] for k in sorted(np.random.default_rng(seed).choice(len(ids), max_shapes, replace=False))]
+    (mu_s, var_s), (mu_g, var_g) = run.encode_posteriors(ids)
+    return FittedPrior(fit_gaussian(mu_s.cpu(), var_s.cpu()), fit_gaussian(mu_g.cpu(), var_g.cpu()), len(ids))
+
+
+def prior_codes(run, n, seed=0, prior="standard", fitted=None):
+    """``n`` structure and geometry codes drawn from ``prior``: ``z_s, z_g`` ``(n, latent)`` float32.
+
+    ``fitted``: a :class:`FittedPrior` to reuse (else :func:`fit_prior` of the run's
+    training split, where ``prior == "fitted"``).
+    """
+    z = seeded_normal(2 * n, run.model.config.latent, seed)
+    return space_codes(run, "structure", z[:n], prior, fitted), space_codes(run, "geometry", z[n:], prior, fitted)
+
+
+def space_codes(run, space, normal, prior="standard", fitted=None):
+    """Standard-normal draws ``(n, latent)`` as codes of one latent space (``"structure"``
+    or ``"geometry"``) under ``prior``."""
+    if prior not in PRIORS:
+        raise InputError("--prior", f"must be one of {', '.join(PRIORS)}, got {prior!r}")
+    if prior == "standard":
+        return normal
+    fitted = fitted or fit_prior(run)
+    return getattr(fitted, space).map(normal)
