@@ -36,10 +36,10 @@ def reconstruct(run: LoadedRun, shape_ids: Sequence[str]) -> list[ShapeGeometry]
     return decode(run, z_s, z_g)
 
 
-def generate(run: LoadedRun, n: int, seed: int = 0, prior: str = "standard") -> list[ShapeGeometry]:
+def generate(run: LoadedRun, n: int, seed: int = 0, prior: str = "fitted") -> list[ShapeGeometry]:
     """``n`` new shapes, their codes drawn from a seeded generator under ``prior``:
-    ``"standard"`` (``N(0, I)``, the paper's) or ``"fitted"`` (a Gaussian fitted to the
-    training shapes' codes, :mod:`dsgnet.prior`)."""
+    ``"fitted"`` (a Gaussian fitted to the training shapes' codes, :mod:`dsgnet.prior`) or
+    ``"standard"`` (``N(0, I)``, the paper's)."""
     z_s, z_g = prior_codes(run, n, seed, prior)
     return decode(run, z_s, z_g)
 

@@ -12,8 +12,10 @@ of one picture. :func:`execute` decodes the codes, optionally post-processes the
 and, at the top of the output folder, ``<command>.png`` (the captioned picture) and
 ``summary.json`` (what was decoded, from what, the files, the post-processing gaps).
 
-Codes: a stored shape's are the means of its posteriors; samples are ``N(0, I)``
-draws from a seeded numpy generator; interpolation is linear in the latent spaces.
+Codes: a stored shape's are the means of its posteriors; samples are seeded numpy
+standard-normal draws mapped through the prior (:mod:`dsgnet.prior`: by default the
+Gaussian fitted to the training codes, or ``N(0, I)`` itself); interpolation is linear in
+the latent spaces.
 """
 
 import functools
@@ -106,7 +108,7 @@ def plan_reconstruct(run, shape_ids):
     return Plan("reconstruct", items, 2 * min(len(shape_ids), 3), {"shape_ids": list(shape_ids)})
 
 
-def plan_generate(run, n, seed=0, prior="standard"):
+def plan_generate(run, n, seed=0, prior="fitted"):
     """``n`` shapes with codes from ``prior`` (:mod:`dsgnet.prior`: ``N(0, I)`` or fitted)."""
     z_s, z_g = prior_codes(run, n, seed, prior)
     items = [Item(f"sample_{k:03d}", f"sample {k}", z_s=z_s[k], z_g=z_g[k]) for k in range(n)]
@@ -163,7 +165,7 @@ def plan_mix(run, structure, geometry):
     return Plan("mix", items, len(items), {"structure": structure, "geometry": geometry})
 
 
-def plan_explore(run, a, fix="structure", n=6, seed=0, prior="standard"):
+def plan_explore(run, a, fix="structure", n=6, seed=0, prior="fitted"):
     """Keep one of A's codes and sample the other ``n`` times from ``prior``."""
     if fix not in ("structure", "geometry"):
         raise InputError("--fix", f"must be 'structure' or 'geometry', got {fix!r}")

@@ -50,11 +50,12 @@ def app_options(fn):
 prior_option = click.option(
     "--prior",
     type=click.Choice(["standard", "fitted"]),
-    default="standard",
+    default="fitted",
     show_default=True,
-    help="standard: z ~ N(0, I), the paper's; fitted: the Gaussian with the mean and covariance of the "
-    "training shapes' codes (encodes up to 1000 of them first, a few seconds), which keeps the draws "
-    "near codes the decoder knows when training was short.",
+    help="fitted: the Gaussian with the mean and covariance of the training shapes' codes (encodes up "
+    "to 1000 of them first: 7 s for 324 on 2 cores), whose draws stay near the few directions the codes "
+    "span; standard: z ~ N(0, I), the paper's, which after hours rather than days of training gives "
+    "fewer, more averaged structures (docs/applications.md).",
 )
 
 

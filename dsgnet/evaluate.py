@@ -14,8 +14,8 @@ itself). Codes of stored shapes are their posterior means.
   output for A's structure and B's geometry; the tree with A's tree.
 - ``reconstruction`` (Table 1): decode each test shape's own codes; the ground truth is
   the stored registered part meshes (the shape as the network was given it).
-- ``generation``: ``n`` samples of ``z_s, z_g`` from the prior (``N(0, I)``, or the
-  Gaussian fitted to the training codes: :mod:`dsgnet.prior`) against the test shapes:
+- ``generation``: ``n`` samples of ``z_s, z_g`` from the prior (by default the Gaussian
+  fitted to the training codes, or the paper's ``N(0, I)``: :mod:`dsgnet.prior`) against the test shapes:
   coverage and quality (StructureNet's, lower is better) under CD and under HIS.
 
 A decode with no parts has no points: it is counted (``empty``) and left out of the means.
@@ -244,7 +244,7 @@ def tree_coverage_quality(generated, references):
 
 
 def evaluate_generation(run, n=1000, points=POINTS, seed=0, limits=LIMITS, workers=2, split="test", progress=None,
-                        prior="standard"):  # fmt: skip
+                        prior="fitted"):  # fmt: skip
     """generation: ``n`` samples of ``prior`` against the test shapes, coverage / quality under CD and HIS."""
     t0 = time.perf_counter()
     fitted = fit_prior(run) if prior == "fitted" else None

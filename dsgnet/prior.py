@@ -1,11 +1,12 @@
-"""Where new shapes' codes come from: the paper's ``N(0, I)``, or a Gaussian fitted to the
-training shapes' codes.
+"""Where new shapes' codes come from: a Gaussian fitted to the training shapes' codes (the
+default), or the paper's ``N(0, I)``.
 
 A VAE trained for hours rather than the paper's days has codes that fill only part of
 ``N(0, I)``: the latent normalisation gives every coordinate zero mean and unit variance
-over the training set, but the codes of a few hundred shapes lie near a subspace of their
-128 dimensions, so most standard-normal draws are unlike any code the decoder has seen
-(docs/applications.md measures what that does to generation). The **fitted** prior is the
+over the training shapes, but their codes lie near a few directions of the 128 (90% of
+the variance in 5 on a 1486-step SynChair run), so most standard-normal draws are unlike
+any code the decoder has seen (docs/applications.md measures what that does to
+generation: coverage and quality about 1.5-2x worse). The **fitted** prior is the
 Gaussian with the mean and covariance of the aggregate posterior, the mixture of the
 training shapes' posteriors ``N(mu_i, diag(sigma_i^2))``: mean ``mean(mu_i)``, covariance
 ``cov(mu_i) + mean(diag(sigma_i^2))`` (the covariance of the means, population-normalised,
@@ -102,7 +103,7 @@ def fit_prior(run, split="train", max_shapes=MAX_FIT_SHAPES, seed=0):
     return FittedPrior(fit_gaussian(mu_s.cpu(), var_s.cpu()), fit_gaussian(mu_g.cpu(), var_g.cpu()), len(ids))
 
 
-def prior_codes(run, n, seed=0, prior="standard", fitted=None):
+def prior_codes(run, n, seed=0, prior="fitted", fitted=None):
     """``n`` structure and geometry codes drawn from ``prior``: ``z_s, z_g`` ``(n, latent)`` float32.
 
     ``fitted``: a :class:`FittedPrior` to reuse (else :func:`fit_prior` of the run's
@@ -112,7 +113,7 @@ def prior_codes(run, n, seed=0, prior="standard", fitted=None):
     return space_codes(run, "structure", z[:n], prior, fitted), space_codes(run, "geometry", z[n:], prior, fitted)
 
 
-def space_codes(run, space, normal, prior="standard", fitted=None):
+def space_codes(run, space, normal, prior="fitted", fitted=None):
     """Standard-normal draws ``(n, latent)`` as codes of one latent space (``"structure"``
     or ``"geometry"``) under ``prior``."""
     if prior not in PRIORS:

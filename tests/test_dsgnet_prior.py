@@ -47,7 +47,7 @@ def test_fitted_gaussian_has_the_mixtures_moments(rng):
 
 
 def test_standard_prior_keeps_the_seeded_draws(run):
-    z_s, z_g = prior.prior_codes(run, 3, seed=5)
+    z_s, z_g = prior.prior_codes(run, 3, seed=5, prior="standard")
     z = seeded_normal(6, run.model.config.latent, 5)
     assert torch.equal(z_s, z[:3]) and torch.equal(z_g, z[3:])
     with pytest.raises(InputError, match="--prior"):
@@ -69,7 +69,7 @@ def test_fitted_prior_is_fitted_to_the_training_codes(run):
     z_s, z_g = prior.prior_codes(run, 4, seed=1, prior="fitted", fitted=fitted)
     again = prior.prior_codes(run, 4, seed=1, prior="fitted")
     assert torch.allclose(z_s, again[0]) and torch.allclose(z_g, again[1])  # the same seed, the same codes
-    assert not torch.allclose(z_s, prior.prior_codes(run, 4, seed=1)[0])
+    assert not torch.allclose(z_s, prior.prior_codes(run, 4, seed=1, prior="standard")[0])
 
 
 def test_generate_and_explore_take_the_prior(run, tmp_path):
