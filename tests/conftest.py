@@ -27,3 +27,16 @@ def synchair_shards(tmp_path_factory):
     params = Params(registration={"report_samples": 2000, "samples": 8000}, relation_samples=512)
     preprocess(str(root / "shapes"), str(root / "shards"), params, workers=2, log=lambda *_: None)
     return str(root / "shards")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(synchair_shards, tmp_path_factory):
+    """The folder of a run trained for 2 steps with a narrow network (junk shapes, real files)."""
+    from dsgnet.model import Config
+    from dsgnet.train import Options, Run
+
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    config = Config(feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(8, 4))
+    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8)
+    Run(synchair_shards, out, options, config, log=lambda *_: None).train()
+    return str(out)

@@ -16,22 +16,10 @@ from acapkit.treedist import tree_score
 from dsgnet import apps
 from dsgnet import evaluate as ev
 from dsgnet.cli import main
-from dsgnet.model import Config
 from dsgnet.postprocess import postprocess
 from dsgnet.runs import load_run
-from dsgnet.train import Options, Run
 
 TINY = ["--max-parts", "4", "--max-depth", "1", "--threads", "2"]  # junk trees stay small
-
-
-@pytest.fixture(scope="module")
-def tiny_run(synchair_shards, tmp_path_factory):
-    """A run trained for 2 steps with a narrow network."""
-    out = tmp_path_factory.mktemp("apps") / "run"
-    config = Config(feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(8, 4))
-    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8)
-    Run(synchair_shards, out, options, config, log=lambda *_: None).train()
-    return str(out)
 
 
 @pytest.fixture(scope="module")

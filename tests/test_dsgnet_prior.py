@@ -9,19 +9,13 @@ from acapkit.errors import InputError
 from dsgnet import api, apps, prior
 from dsgnet import evaluate as ev
 from dsgnet.cli import main
-from dsgnet.model import Config
 from dsgnet.runs import load_run, seeded_normal
-from dsgnet.train import Options, Run
 
 
 @pytest.fixture(scope="module")
-def run(synchair_shards, tmp_path_factory):
-    """A run trained for 2 steps with a narrow network, loaded."""
-    out = tmp_path_factory.mktemp("prior") / "run"
-    config = Config(feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(8, 4))
-    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8)
-    Run(synchair_shards, out, options, config, log=lambda *_: None).train()
-    return load_run(str(out))
+def run(tiny_run):
+    """The tiny run (conftest), loaded."""
+    return load_run(tiny_run)
 
 
 def test_fitted_gaussian_has_the_mixtures_moments(rng):
