@@ -290,8 +290,7 @@ def evaluate(runs, benchmark, pairs, n, points, no_emd, split, seed, prior, sync
         results.append(res)
     out = out or f"evaluate-{benchmark}.json"
     settings = {"split": split, "pairs": pairs, "n": n, "seed": seed, "prior": prior, "synchair_seed": synchair_seed,
-                "emd": not no_emd,
-                "max_parts": max_parts, "max_depth": max_depth}  # fmt: skip
+                "emd": not no_emd, "max_parts": max_parts, "max_depth": max_depth}  # fmt: skip
     text = json.dumps(ev.report(benchmark, results, points, settings), indent=1) + "\n"
     write_atomic(out, lambda fh: fh.write(text))
     if not quiet:

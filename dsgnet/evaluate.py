@@ -267,8 +267,7 @@ def evaluate_generation(run, n=1000, points=POINTS, seed=0, limits=LIMITS, worke
     figures = {"coverage_cd": cq.coverage, "quality_cd": cq.quality, "coverage_fraction": cq.coverage_fraction,
                "coverage_his": his_cov, "quality_his": his_qual, "generated": n, "references": len(refs),
                "empty": n - len(keep), "prior": prior, "seconds_prior": t_prior, "seconds_decode": t_decode,
-               "seconds_cd": t_cd,
-               "seconds_his": time.perf_counter() - t2}  # fmt: skip
+               "seconds_cd": t_cd, "seconds_his": time.perf_counter() - t2}  # fmt: skip
     shapes = [{"sample": k, "parts": g.n_parts} for k, g in enumerate(geoms)]
     return _result(run, figures, shapes, t0)
 

@@ -70,14 +70,18 @@ def fit_gaussian(means, variances):
     Returns
     -------
     CodeGaussian   mean ``means.mean(0)``, covariance ``cov(means) + diag(variances.mean(0))``
+      (plus 1e-9 of its mean diagonal, so that it factors where the variances underflow)
     """
     means = np.asarray(means, dtype=np.float64)
     variances = np.asarray(variances, dtype=np.float64)
     if means.ndim != 2 or len(means) == 0 or means.shape != variances.shape:
         raise ValueError(f"need (n, L) means and variances, got {means.shape} and {variances.shape}")
+    if not (np.isfinite(means).all() and np.isfinite(variances).all()):
+        raise ValueError("the codes are not finite")
     mean = means.mean(axis=0)
     centred = means - mean
     covariance = centred.T @ centred / len(means) + np.diag(variances.mean(axis=0))
+    covariance[np.diag_indices_from(covariance)] += 1e-9 * max(np.trace(covariance) / len(mean), 1e-30)
     return CodeGaussian(mean, np.linalg.cholesky(covariance))
 
 
@@ -87,20 +91,28 @@ def fit_prior(run, split="train", max_shapes=MAX_FIT_SHAPES, seed=0):
     Parameters
     ----------
     run : LoadedRun
-    split : str        the shards' split to fit to (``"train"``, ``"val"``, ``"test"``, ``"all"``)
+    split : str        the shards' split to fit to (``"train"``, ``"val"``, ``"test"``, ``"all"``);
+                       an empty ``"train"`` split (shards too small to split) means all shapes
     max_shapes : int   a seeded subset of this many where the split has more
 
     Raises
     ------
-    InputError   the split is empty
+    InputError   the split is empty, or the run's codes are not finite (a diverged run)
     """
     ids = list(run.shards.ids) if split == "all" else list(run.shards.split(split))
+    if not ids and split == "train":
+        ids = list(run.shards.ids)
     if not ids:
         raise InputError(run.shards.folder, f"the {split!r} split is empty: no codes to fit a prior to")
     if len(ids) > max_shapes:
         ids = [ids[k] for k in sorted(np.random.default_rng(seed).choice(len(ids), max_shapes, replace=False))]
     (mu_s, var_s), (mu_g, var_g) = run.encode_posteriors(ids)
-    return FittedPrior(fit_gaussian(mu_s.cpu(), var_s.cpu()), fit_gaussian(mu_g.cpu(), var_g.cpu()), len(ids))
+    try:
+        gaussians = [fit_gaussian(mu.cpu(), var.cpu()) for mu, var in ((mu_s, var_s), (mu_g, var_g))]
+    except ValueError as exc:
+        raise InputError(run.path, f"cannot fit a prior to its training codes ({exc}; a diverged run?); "
+                                   "--prior standard draws N(0, I) without them") from None  # fmt: skip
+    return FittedPrior(*gaussians, len(ids))
 
 
 def prior_codes(run, n, seed=0, prior="fitted", fitted=None):
@@ -109,6 +121,9 @@ def prior_codes(run, n, seed=0, prior="fitted", fitted=None):
     ``fitted``: a :class:`FittedPrior` to reuse (else :func:`fit_prior` of the run's
     training split, where ``prior == "fitted"``).
     """
+    _check(prior)
+    if prior == "fitted" and fitted is None:
+        fitted = fit_prior(run)  # once for both spaces
     z = seeded_normal(2 * n, run.model.config.latent, seed)
     return space_codes(run, "structure", z[:n], prior, fitted), space_codes(run, "geometry", z[n:], prior, fitted)
 
@@ -116,9 +131,13 @@ def prior_codes(run, n, seed=0, prior="fitted", fitted=None):
 def space_codes(run, space, normal, prior="fitted", fitted=None):
     """Standard-normal draws ``(n, latent)`` as codes of one latent space (``"structure"``
     or ``"geometry"``) under ``prior``."""
-    if prior not in PRIORS:
-        raise InputError("--prior", f"must be one of {', '.join(PRIORS)}, got {prior!r}")
+    _check(prior)
     if prior == "standard":
         return normal
     fitted = fitted or fit_prior(run)
     return getattr(fitted, space).map(normal)
+
+
+def _check(prior):
+    if prior not in PRIORS:
+        raise InputError("--prior", f"must be one of {', '.join(PRIORS)}, got {prior!r}")

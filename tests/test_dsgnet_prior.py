@@ -92,3 +92,30 @@ def test_cli_prior_choices_are_the_modules():
     import dsgnet.cli_apps as cli_apps
 
     assert tuple(cli_apps.prior_option(lambda: None).__click_params__[0].type.choices) == prior.PRIORS
+
+
+def test_fitted_prior_survives_bad_codes_and_small_shards(run, monkeypatch):
+    latent = run.model.config.latent
+    calls = []
+    real = run.encode_posteriors
+
+    def counted(ids, *args):
+        calls.append(len(ids))
+        return real(ids, *args)
+
+    monkeypatch.setattr(run, "encode_posteriors", counted)
+    prior.prior_codes(run, 2)
+    assert len(calls) == 1  # one fit serves both spaces
+    monkeypatch.setattr(run.shards, "split", lambda name: [])
+    assert prior.fit_prior(run).n_shapes == len(run.shards.ids)  # no training split: every shape
+    with pytest.raises(InputError, match="'val' split is empty"):
+        prior.fit_prior(run, split="val")
+    nan = torch.full((3, latent), float("nan"))
+    monkeypatch.setattr(run, "encode_posteriors", lambda ids, *a: ((nan, nan.abs()), (nan, nan.abs())))
+    with pytest.raises(InputError, match="--prior standard"):
+        prior.prior_codes(run, 2)
+    with pytest.raises(ValueError, match="not finite"):
+        prior.fit_gaussian(np.full((2, 3), np.nan), np.ones((2, 3)))
+    # variances that underflow to 0 with fewer codes than dimensions still factor
+    g = prior.fit_gaussian(np.eye(3)[:2], np.zeros((2, 3)))
+    assert np.isfinite(g.factor).all()
