@@ -52,8 +52,9 @@ prior_option = click.option(
     type=click.Choice(["standard", "fitted"]),
     default="fitted",
     show_default=True,
-    help="fitted: the Gaussian with the mean and covariance of the training shapes' codes (encodes up "
-    "to 1000 of them first: 7 s for 324 on 2 cores), whose draws stay near the few directions the codes "
+    help="fitted: the Gaussian with the mean and covariance of the training shapes' codes (the first "
+    "time after each checkpoint it encodes up to 1000 of them, 7 s for 324 on 2 cores, and keeps the fit "
+    "in RUN/prior.npz), whose draws stay near the few directions the codes "
     "span; standard: z ~ N(0, I), the paper's, which after hours rather than days of training gives "
     "fewer, more averaged structures (docs/applications.md).",
 )

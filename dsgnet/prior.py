@@ -14,22 +14,30 @@ plus the mean posterior variance; positive definite). Structure and geometry cod
 fitted and drawn independently, as the paper draws them.
 
 The same ``seed`` gives the same standard-normal draws under both priors (the fitted one
-maps them through its mean and Cholesky factor), so ``--prior`` changes only the map.
+maps them through its mean and Cholesky factor), so ``--prior`` changes only the map. A
+fit is kept in the run folder (:data:`CACHE`) and reused while the checkpoint and the
+fitted shapes stay the same.
 """
 
+import hashlib
+import os
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from acapkit.errors import InputError
+from acapkit.fileio import write_atomic
 from dsgnet.runs import seeded_normal
+from dsgnet.train import CHECKPOINT
 
 #: The choices of :func:`prior_codes` (``--prior``).
 PRIORS = ("standard", "fitted")
 #: Training shapes a fitted prior is estimated from at most (a seeded subset beyond it):
 #: enough for a 128-dimensional covariance, bounded time on the full SynChair (8100).
 MAX_FIT_SHAPES = 1000
+#: The fitted prior, in the run folder: refitted when the checkpoint or the shapes change.
+CACHE = "prior.npz"
 
 
 @dataclass
@@ -85,7 +93,7 @@ def fit_gaussian(means, variances):
     return CodeGaussian(mean, np.linalg.cholesky(covariance))
 
 
-def fit_prior(run, split="train", max_shapes=MAX_FIT_SHAPES, seed=0):
+def fit_prior(run, split="train", max_shapes=MAX_FIT_SHAPES, seed=0, cache=True):
     """Fit the structure and geometry Gaussians to a split's codes (encoding every shape).
 
     Parameters
@@ -94,6 +102,7 @@ def fit_prior(run, split="train", max_shapes=MAX_FIT_SHAPES, seed=0):
     split : str        the shards' split to fit to (``"train"``, ``"val"``, ``"test"``, ``"all"``);
                        an empty ``"train"`` split (shards too small to split) means all shapes
     max_shapes : int   a seeded subset of this many where the split has more
+    cache : bool       reuse and keep the fit in the run folder (:data:`CACHE`)
 
     Raises
     ------
@@ -106,13 +115,49 @@ def fit_prior(run, split="train", max_shapes=MAX_FIT_SHAPES, seed=0):
         raise InputError(run.shards.folder, f"the {split!r} split is empty: no codes to fit a prior to")
     if len(ids) > max_shapes:
         ids = [ids[k] for k in sorted(np.random.default_rng(seed).choice(len(ids), max_shapes, replace=False))]
+    path, key = os.path.join(run.path, CACHE), _cache_key(run, ids)
+    if cache and (fitted := _load(path, key)) is not None:
+        return fitted
     (mu_s, var_s), (mu_g, var_g) = run.encode_posteriors(ids)
     try:
         gaussians = [fit_gaussian(mu.cpu(), var.cpu()) for mu, var in ((mu_s, var_s), (mu_g, var_g))]
     except ValueError as exc:
         raise InputError(run.path, f"cannot fit a prior to its training codes ({exc}; a diverged run?); "
                                    "--prior standard draws N(0, I) without them") from None  # fmt: skip
-    return FittedPrior(*gaussians, len(ids))
+    fitted = FittedPrior(*gaussians, len(ids))
+    if cache:
+        _save(path, key, fitted)
+    return fitted
+
+
+def _cache_key(run, ids):
+    """What a fit depends on: the checkpoint file (size, modification time, step) and the shapes."""
+    stat = os.stat(os.path.join(run.path, CHECKPOINT))
+    text = "\n".join([str(stat.st_size), str(stat.st_mtime_ns), str(run.step), *ids])
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _load(path, key):
+    """The cached fit when its key matches; None where there is none or it is unreadable."""
+    try:
+        with np.load(path) as f:
+            if str(f["key"]) != key:
+                return None
+            return FittedPrior(CodeGaussian(f["structure_mean"], f["structure_factor"]),
+                               CodeGaussian(f["geometry_mean"], f["geometry_factor"]), int(f["n_shapes"]))  # fmt: skip
+    except (OSError, KeyError, ValueError, EOFError):
+        return None
+
+
+def _save(path, key, fitted):
+    """Keep a fit beside the checkpoint; a read-only run folder only costs the refit next time."""
+    arrays = {"key": np.array(key), "n_shapes": np.array(fitted.n_shapes),
+              "structure_mean": fitted.structure.mean, "structure_factor": fitted.structure.factor,
+              "geometry_mean": fitted.geometry.mean, "geometry_factor": fitted.geometry.factor}  # fmt: skip
+    try:
+        write_atomic(path, lambda fh: np.savez(fh, **arrays), mode="wb")
+    except OSError:
+        pass
 
 
 def prior_codes(run, n, seed=0, prior="fitted", fitted=None):

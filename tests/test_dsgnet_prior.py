@@ -1,5 +1,7 @@
 """Priors of generated codes: N(0, I) and the Gaussian fitted to the training codes."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -104,12 +106,16 @@ def test_fitted_prior_survives_bad_codes_and_small_shards(run, monkeypatch):
         return real(ids, *args)
 
     monkeypatch.setattr(run, "encode_posteriors", counted)
+    cache = os.path.join(run.path, prior.CACHE)
+    if os.path.exists(cache):
+        os.remove(cache)
     prior.prior_codes(run, 2)
     assert len(calls) == 1  # one fit serves both spaces
     monkeypatch.setattr(run.shards, "split", lambda name: [])
     assert prior.fit_prior(run).n_shapes == len(run.shards.ids)  # no training split: every shape
     with pytest.raises(InputError, match="'val' split is empty"):
         prior.fit_prior(run, split="val")
+    os.remove(cache)
     nan = torch.full((3, latent), float("nan"))
     monkeypatch.setattr(run, "encode_posteriors", lambda ids, *a: ((nan, nan.abs()), (nan, nan.abs())))
     with pytest.raises(InputError, match="--prior standard"):
@@ -119,3 +125,31 @@ def test_fitted_prior_survives_bad_codes_and_small_shards(run, monkeypatch):
     # variances that underflow to 0 with fewer codes than dimensions still factor
     g = prior.fit_gaussian(np.eye(3)[:2], np.zeros((2, 3)))
     assert np.isfinite(g.factor).all()
+
+
+def test_a_fit_is_kept_in_the_run_folder_until_the_checkpoint_changes(run, monkeypatch):
+    cache = os.path.join(run.path, prior.CACHE)
+    first = prior.fit_prior(run)
+    assert os.path.isfile(cache)
+    real, calls = run.encode_posteriors, []
+    monkeypatch.setattr(run, "encode_posteriors", lambda ids, *a: calls.append(ids) or real(ids, *a))
+    again = prior.fit_prior(run)
+    assert not calls  # read back, not refitted
+    assert np.array_equal(again.structure.factor, first.structure.factor) and again.n_shapes == first.n_shapes
+    prior.fit_prior(run, max_shapes=2)  # other shapes: refitted
+    assert len(calls) == 1
+    checkpoint = os.path.join(run.path, "checkpoint.pt")
+    stat = os.stat(checkpoint)
+    os.utime(checkpoint, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # a new checkpoint: refitted
+    prior.fit_prior(run)
+    assert len(calls) == 2
+    with open(cache, "wb") as fh:
+        fh.write(b"not an npz")  # damaged: refitted and rewritten
+    assert np.allclose(prior.fit_prior(run).geometry.mean, first.geometry.mean)
+    assert len(calls) == 3 and prior.fit_prior(run) is not None and len(calls) == 3
+    monkeypatch.setattr(prior, "write_atomic", lambda *a, **k: (_ for _ in ()).throw(OSError("read-only")))
+    os.remove(cache)
+    assert prior.fit_prior(run).n_shapes == first.n_shapes  # an unwritable folder only costs the refit
+    assert not os.path.exists(cache)
+    prior.fit_prior(run, cache=False)
+    assert len(calls) == 5
