@@ -411,8 +411,8 @@ class DSGNet(nn.Module):
     @torch.no_grad()
     def encode_means(self, batch):
         """The codes' means ``(B, latent), (B, latent)`` (structure, geometry) of a batch's shapes."""
-        s_root, g_root = self.encode(batch)
-        return self.struct_sampler.mean(s_root), self.geom_sampler.mean(g_root)
+        (mu_s, _), (mu_g, _) = self.encode_posteriors(batch)
+        return mu_s, mu_g
 
     def encode_posteriors(self, batch):
         """The codes' posteriors of a batch's shapes: ``(mu_s, logvar_s), (mu_g, logvar_g)``,
