@@ -14,17 +14,8 @@ handlers attached) and takes ``progress`` callbacks; the CLI draws the bars.
 """
 
 import logging
-from importlib import metadata as _metadata
 
-try:  # first: submodules read it while the package is still importing
-    __version__ = _metadata.version("acapkit")
-except _metadata.PackageNotFoundError:  # a source tree that was never installed
-    __version__ = "0+unknown"
-
-# The submodule acapkit.template is imported before the function template() takes its
-# name at the top: ``from acapkit.template import get_template`` keeps working.
-from acapkit import acap, meshio, metrics, obb, parttree, registration, render, shards
-from acapkit import template as template_module
+from acapkit import datasets, geometry, io, metrics, parts, registration, render, shards
 from acapkit.api import (
     chamfer,
     coverage_quality,
@@ -45,10 +36,17 @@ from acapkit.api import (
 )
 from acapkit.errors import AcapkitError, InputError, MeshReadError
 from acapkit.extras import MissingExtra
-from acapkit.obb import Box
-from acapkit.parttree import PartNode, PartTree
+
+# The 0.1 module names, kept for one version (CHANGELOG.md lists every move)
+from acapkit.geometry import acap  # noqa: E402
+from acapkit.geometry import boxes as obb  # noqa: E402
+from acapkit.geometry.boxes import Box
+from acapkit.geometry.template import Template
+from acapkit.io import meshes as meshio  # noqa: E402
+from acapkit.parts import tree as parttree  # noqa: E402
+from acapkit.parts.tree import PartNode, PartTree
 from acapkit.registration import Options, Registration
-from acapkit.template import Template
+from acapkit.version import __version__
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
@@ -64,20 +62,20 @@ __all__ = [
     "Registration",
     "Template",
     "__version__",
-    "acap",
     "chamfer",
     "coverage_quality",
+    "datasets",
     "decode",
     "detect_relations",
     "emd",
     "encode",
     "fit_obb",
+    "geometry",
+    "io",
     "load_mesh",
-    "meshio",
     "metrics",
-    "obb",
     "open_shards",
-    "parttree",
+    "parts",
     "read_tree",
     "register",
     "registration",
@@ -86,7 +84,6 @@ __all__ = [
     "save_mesh",
     "shards",
     "template",
-    "template_module",
     "tree_distance",
     "write_tree",
 ]

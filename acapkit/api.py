@@ -11,15 +11,17 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from acapkit import acap as _acap
-from acapkit import meshio, obb, registration
+from acapkit import registration
 from acapkit.errors import InputError
+from acapkit.geometry import acap as _acap
+from acapkit.geometry import boxes as obb
+from acapkit.io import meshes as meshio
 from acapkit.typed import ArrayLike, FloatArray, Mesh, PathLike
 
 if TYPE_CHECKING:
-    from acapkit.parttree import PartTree
+    from acapkit.geometry.template import Template
+    from acapkit.parts.tree import PartTree
     from acapkit.shards import ShardSet
-    from acapkit.template import Template
 
 #: what ``reference`` may be: None (the template box), a Template, an ACAPReference or (vertices, faces)
 Reference = Any
@@ -32,7 +34,7 @@ def template() -> Template:
     -------
     Template   ``.vertices (5402, 3) float``, ``.faces (10800, 3) int``, ``.sha256``, ...
     """
-    from acapkit.template import get_template
+    from acapkit.geometry.template import get_template
 
     return get_template()
 
@@ -103,7 +105,7 @@ def encode(
     encoding : "bounded", "reference" or "exact"
       ``"bounded"`` (default, what ``acapkit preprocess`` writes): the authors' one-ring
       fits, corrected where needed so that :func:`decode` gives ``vertices`` back within
-      2.5e-3 of the diagonal (``acapkit.acap.ROUND_TRIP_TOLERANCE``). ``"reference"``: the
+      2.5e-3 of the diagonal (``acapkit.geometry.acap.ROUND_TRIP_TOLERANCE``). ``"reference"``: the
       fits alone (the authors' released features; off by up to an edge length at sharp
       creases). ``"exact"``: corrected to decode back to 1e-12.
 
@@ -152,7 +154,7 @@ def register(
     vertices : (n, 3) float
     faces : (m, 3) int
     seed : int       surface-sampling seed (results are deterministic)
-    repair : bool    clean and isotropically remesh first (:func:`acapkit.repair.repair`,
+    repair : bool    clean and isotropically remesh first (:func:`acapkit.geometry.repair.repair`,
                      the ``[remesh]`` extra)
     options : Options, optional   every other setting; its ``seed`` is replaced by ``seed``
 
@@ -165,7 +167,7 @@ def register(
 
     v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     if repair:
-        from acapkit.repair import repair as repair_mesh
+        from acapkit.geometry.repair import repair as repair_mesh
 
         v, f = repair_mesh(v, f)
     opts = replace(options or registration.Options(), seed=seed)
@@ -184,21 +186,21 @@ def read_tree(path: PathLike, semantics: Any = None) -> PartTree:
     -------
     PartTree   ``.root`` (PartNode: ``label``, ``box (12,)``, ``children``, ``edges``, ``mesh``)
     """
-    from acapkit.partnet import read_shape
+    from acapkit.parts.partnet import read_shape
 
     return read_shape(path, semantics)
 
 
 def write_tree(tree: PartTree, path: PathLike) -> None:
     """Write a part tree as StructureNet JSON."""
-    from acapkit.parttree import write_structurenet
+    from acapkit.parts.tree import write_structurenet
 
     write_structurenet(tree, path)
 
 
 def detect_relations(tree: PartTree, **options: Any) -> PartTree:
     """Adjacency and symmetry edges among every node's children, in place; returns ``tree``."""
-    from acapkit.relations import detect_relations as _detect
+    from acapkit.parts.relations import detect_relations as _detect
 
     _detect(tree, **options)
     return tree
@@ -206,7 +208,7 @@ def detect_relations(tree: PartTree, **options: Any) -> PartTree:
 
 def tree_distance(a: dict, b: dict) -> int:
     """HierInsSeg tree edit distance between two JSON trees (nodes with ``label``, ``children``)."""
-    from acapkit.treedist import tree_distance as _distance
+    from acapkit.parts.tree_distance import tree_distance as _distance
 
     return _distance(a, b)
 

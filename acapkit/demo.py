@@ -9,8 +9,12 @@ import time
 
 import numpy as np
 
-from acapkit import acap, deform, meshio, obb, render
-from acapkit.template import get_template
+from acapkit import render
+from acapkit.geometry import acap
+from acapkit.geometry import boxes as obb
+from acapkit.geometry import deformations as deform
+from acapkit.geometry.template import get_template
+from acapkit.io import meshes as meshio
 
 
 def demo_part():

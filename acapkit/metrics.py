@@ -42,7 +42,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from acapkit.errors import InputError
-from acapkit.sample import sample_surface
+from acapkit.geometry.sampling import sample_surface
 
 # The bounds are sums of float64 products with some cancellation (D^2 - 2 D o + o^2);
 # pairs are pruned against them lowered by this fraction, far above their rounding error.

@@ -17,8 +17,13 @@ import tracemalloc  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from acapkit import acap, deform, obb, rotations  # noqa: E402
-from acapkit.template import Template, box_mesh  # noqa: E402
+from acapkit.geometry import (
+    acap,  # noqa: E402
+    rotations,
+)
+from acapkit.geometry import boxes as obb
+from acapkit.geometry import deformations as deform
+from acapkit.geometry.template import Template, box_mesh  # noqa: E402
 
 
 def best_of(fn, repeat=20):
@@ -128,7 +133,7 @@ def decode_torch_before(decoder, features):
     own right-hand-side product, pinned solve and re-centring, concatenated."""
     import torch
 
-    from dsgnet.acap_torch import _PinnedSolve
+    from dsgnet.nn.acap_decode import _PinnedSolve
 
     out = []
     for lo in range(0, len(features), decoder.chunk):
@@ -283,7 +288,7 @@ def main():
     try:
         import torch
 
-        from dsgnet.acap_torch import ACAPDecoder
+        from dsgnet.nn.acap_decode import ACAPDecoder
 
         torch.set_num_threads(1)
         decoder = ACAPDecoder()

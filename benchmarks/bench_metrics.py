@@ -17,7 +17,8 @@ import time
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from acapkit import metrics, synchair
+from acapkit import metrics
+from acapkit.datasets import synchair
 
 N_STRUCTURES = 54
 

@@ -21,11 +21,11 @@ import time
 
 import torch
 
-from acapkit import synchair
+from acapkit.datasets import synchair
 from dsgnet.evaluate import evaluate_mix, evaluate_reconstruction
 from dsgnet.model import Config
 from dsgnet.runs import load_run
-from dsgnet.train import PRECISIONS, Options, Run, resolve_precision
+from dsgnet.train.trainer import PRECISIONS, Options, Run, resolve_precision
 from pipelines.preprocess import preprocess
 from pipelines.stages import ACAP_ENCODINGS, Params
 

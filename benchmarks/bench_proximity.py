@@ -1,4 +1,4 @@
-"""Point-to-mesh distances: libigl's AABB (acapkit.proximity) beside the numpy search it
+"""Point-to-mesh distances: libigl's AABB (acapkit.geometry.proximity) beside the numpy search it
 replaced (kept as the oracle), and libigl's cotangent Laplacian and edges beside ours.
 
 Run: python benchmarks/bench_proximity.py
@@ -16,10 +16,12 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from acapkit import procedural, registration, topology  # noqa: E402
-from acapkit.proximity import MeshDistance, points_to_mesh_distance_reference  # noqa: E402
-from acapkit.sample import sample_surface  # noqa: E402
-from acapkit.template import get_template  # noqa: E402
+from acapkit import registration  # noqa: E402
+from acapkit.datasets import procedural
+from acapkit.geometry import topology
+from acapkit.geometry.proximity import MeshDistance, points_to_mesh_distance_reference  # noqa: E402
+from acapkit.geometry.sampling import sample_surface  # noqa: E402
+from acapkit.geometry.template import get_template  # noqa: E402
 
 
 def cpu_best(fn, repeat=3):

@@ -29,8 +29,10 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 
-from acapkit import obb, procedural, registration  # noqa: E402
-from acapkit.template import get_template  # noqa: E402
+from acapkit import registration  # noqa: E402
+from acapkit.datasets import procedural
+from acapkit.geometry import boxes as obb
+from acapkit.geometry.template import get_template  # noqa: E402
 
 
 def amberg(vertices, faces):
@@ -90,7 +92,7 @@ def crease_table():
     halfway between two rows (one edge cuts the corner off), rounded with radius r, or
     sharp on a row with the rows graded towards it (spacing ``h (1 - (1 - g) exp(-(k /
     2.5)^2))`` k rows away, scaled to keep the sheet's length)."""
-    from acapkit import acap
+    from acapkit.geometry import acap
 
     t = get_template()
     on = np.abs(t.vertices[:, 0] + 0.25) < 1e-9
@@ -148,7 +150,7 @@ def main():
     for module in versions.values():
         module.register(*procedural.cylinder())  # build the template caches once
     if args.only in (None, "cad"):
-        print("== CAD-like low-poly parts (acapkit.procedural.CAD_PARTS, the L-bracket, a T soup)")
+        print("== CAD-like low-poly parts (acapkit.datasets.procedural.CAD_PARTS, the L-bracket, a T soup)")
         cad_table({**procedural.CAD_PARTS, "L-bracket": procedural.l_bracket, "T soup": procedural.t_soup}, versions)
     if args.only in (None, "flat"):
         print("== flat parts (zero thickness)")

@@ -28,7 +28,7 @@ import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 
 from acapkit import shards  # noqa: E402
-from acapkit.template import N_VERTICES, get_template  # noqa: E402
+from acapkit.geometry.template import N_VERTICES, get_template  # noqa: E402
 
 PARTS_PER_SHAPE = 6
 

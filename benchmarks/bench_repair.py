@@ -4,7 +4,7 @@ Run: python benchmarks/bench_repair.py [--parts cylinder,bent_plank,...]
 Each procedural part is turned into a PartNet-like soup: every triangle keeps its own
 three corners, each corner moved by up to 1e-7 of the diagonal (so exact welding finds
 nothing to merge), a third of the triangles wound the other way, and one triangle in ten
-duplicated. It is registered as is and after :func:`acapkit.repair.repair`, with
+duplicated. It is registered as is and after :func:`acapkit.geometry.repair.repair`, with
 several sampling seeds (registration's result varies with its surface samples). Both
 results are scored against the *original soup* by the same quality report (symmetric
 Chamfer mean and Hausdorff over the diagonal, on 10k samples per side; inverted
@@ -22,8 +22,9 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from acapkit import procedural, registration  # noqa: E402
-from acapkit.repair import repair  # noqa: E402
+from acapkit import registration  # noqa: E402
+from acapkit.datasets import procedural
+from acapkit.geometry.repair import repair  # noqa: E402
 
 PARTS = ("cylinder", "capsule", "bent_plank", "l_bracket", "torus_segment", "bevelled_bar", "thin_panel")
 

@@ -3,7 +3,7 @@
 Run: python benchmarks/bench_shards.py [--shapes 400] [--parts 8] [--dir /tmp/bench_shards]
 
 Parts are real registrations: the template registered onto the procedural parts of
-`acapkit.procedural` (a few seconds), encoded as ACAP features. Shapes of `--parts`
+`acapkit.datasets.procedural` (a few seconds), encoded as ACAP features. Shapes of `--parts`
 parts each draw from that pool. The same arrays (per part: features and vertices; per
 shape: centres and boxes) are written as shards and as per-part .npy files, and read
 back warm (page cache; each measurement is the best of 3 passes), single thread:
@@ -30,9 +30,11 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from acapkit import acap, procedural, registration, shards  # noqa: E402
-from acapkit.shard_export import decode_errors  # noqa: E402
-from acapkit.template import get_template  # noqa: E402
+from acapkit import registration, shards  # noqa: E402
+from acapkit.datasets import procedural
+from acapkit.geometry import acap
+from acapkit.geometry.template import get_template  # noqa: E402
+from acapkit.shards.export import decode_errors  # noqa: E402
 
 
 def registered_pool():

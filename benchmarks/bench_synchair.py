@@ -29,7 +29,7 @@ import shutil  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 
-from acapkit import synchair  # noqa: E402
+from acapkit.datasets import synchair  # noqa: E402
 
 
 def disk_usage(folder):
@@ -105,8 +105,9 @@ def _warm_up():
     import scipy.spatial  # noqa: F401
     import trimesh  # noqa: F401
 
-    from acapkit import acap, registration  # noqa: F401
-    from acapkit.template import get_template
+    from acapkit import registration  # noqa: F401
+    from acapkit.geometry import acap
+    from acapkit.geometry.template import get_template
 
     template = get_template()
     acap.encode(template.vertices, template.faces, template.vertices)

@@ -9,9 +9,9 @@ the process's peak memory, and the floating-point work of a step (torch's flop c
 matrix products, forward and backward) with the rate it ran at, against the rate of the
 network's largest layer alone. The batched rows run four times, each adding one change:
 glibc's default allocation (large blocks unmapped when freed, so each step faults in
-fresh pages) and scipy's sparse products; ``dsgnet.memory.retain_freed_memory`` as training
-uses it; the sparse products in ``dsgnet.csr``'s compiled kernel (numba); the widest
-layers in bfloat16 (``dsgnet.modules.WideLinear``) where the CPU has bfloat16 arithmetic,
+fresh pages) and scipy's sparse products; ``dsgnet.train.allocator.retain_freed_memory`` as training
+uses it; the sparse products in ``dsgnet.nn.sparse_matmul``'s compiled kernel (numba); the widest
+layers in bfloat16 (``dsgnet.nn.WideLinear``) where the CPU has bfloat16 arithmetic,
 as ``dsgnet train --precision auto`` runs there (the third row is the default, float32).
 Without --shards it
 first builds shards of 48 SynChair shapes (every 9th structure, 8 geometries) in a
@@ -28,11 +28,13 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from acapkit import synchair
-from dsgnet import csr, memory, reference
+from acapkit.datasets import synchair
+from dsgnet import recursive as reference
 from dsgnet.data import TreeDataset, collate
 from dsgnet.model import Config, DSGNet
-from dsgnet.train import batch_indices, pair_items, resolve_precision
+from dsgnet.nn import sparse_matmul as csr
+from dsgnet.train import allocator as memory
+from dsgnet.train.trainer import batch_indices, pair_items, resolve_precision
 from pipelines.preprocess import preprocess
 from pipelines.stages import Params
 

@@ -12,19 +12,15 @@ torch until a function is used.
 """
 
 import importlib
-from importlib import metadata as _metadata
 
-try:
-    __version__ = _metadata.version("acapkit")
-except _metadata.PackageNotFoundError:  # a source tree that was never installed
-    __version__ = "0+unknown"
+from acapkit.version import __version__
 
 #: public name -> (the module that defines it, its name there)
 _EXPORTS = {
     "LoadedRun": ("dsgnet.runs", "LoadedRun"),
     "ShapeGeometry": ("dsgnet.apps", "ShapeGeometry"),
-    "TrainOptions": ("dsgnet.train", "Options"),
-    "TrainRun": ("dsgnet.train", "Run"),
+    "TrainOptions": ("dsgnet.train.trainer", "Options"),
+    "TrainRun": ("dsgnet.train.trainer", "Run"),
     "decode": ("dsgnet.api", "decode"),
     "generate": ("dsgnet.api", "generate"),
     "interpolate": ("dsgnet.api", "interpolate"),

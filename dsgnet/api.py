@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from dsgnet.apps import ShapeGeometry, decoded_geometry, stored_geometry, write_shape
-from dsgnet.prior import prior_codes
+from dsgnet.apps.prior import prior_codes
 from dsgnet.runs import LoadedRun, load_run
 
 __all__ = ["LoadedRun", "ShapeGeometry", "decode", "generate", "interpolate", "load_run", "mix", "reconstruct",
@@ -38,7 +38,7 @@ def reconstruct(run: LoadedRun, shape_ids: Sequence[str]) -> list[ShapeGeometry]
 
 def generate(run: LoadedRun, n: int, seed: int = 0, prior: str = "fitted") -> list[ShapeGeometry]:
     """``n`` new shapes, their codes drawn from a seeded generator under ``prior``:
-    ``"fitted"`` (a Gaussian fitted to the training shapes' codes, :mod:`dsgnet.prior`) or
+    ``"fitted"`` (a Gaussian fitted to the training shapes' codes, :mod:`dsgnet.apps.prior`) or
     ``"standard"`` (``N(0, I)``, the paper's)."""
     z_s, z_g = prior_codes(run, n, seed, prior)
     return decode(run, z_s, z_g)

@@ -21,11 +21,11 @@ import numpy as np
 import torch
 
 from acapkit.errors import InputError
-from acapkit.parttree import MAX_CHILDREN
-from acapkit.relations import apply_symmetry
-from acapkit.semantics import load_semantics
+from acapkit.geometry.template import get_template
+from acapkit.parts.relations import apply_symmetry
+from acapkit.parts.semantics import load_semantics
+from acapkit.parts.tree import MAX_CHILDREN
 from acapkit.shards import open_shards
-from acapkit.template import get_template
 
 #: Relation types in the order of the model's edge channels.
 EDGE_TYPES = ("ADJ", "ROT_SYM", "TRANS_SYM", "REF_SYM")

@@ -11,7 +11,7 @@ import os
 from dsgnet.apps import execute, plan_generate, plan_interpolate, plan_mix, plan_reconstruct
 from dsgnet.model import Config
 from dsgnet.runs import load_run
-from dsgnet.train import Options, Run
+from dsgnet.train.trainer import Options, Run
 from pipelines.quickstart import run_quickstart
 
 

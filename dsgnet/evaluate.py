@@ -5,7 +5,7 @@ Conventions (:mod:`acapkit.metrics`, ``docs/metrics.md``): shapes are compared o
 meshes; **CD** is the mean of the two directions' mean *squared* nearest-neighbour
 distances, printed x 1e3 as the paper does; **EMD** is the mean Euclidean distance of the
 exact optimal matching, printed x 1e2; **HIS** is the tree distance of
-:mod:`acapkit.treedist` over the ground-truth tree's size (0 is a perfect tree; the paper
+:mod:`acapkit.parts.tree_distance` over the ground-truth tree's size (0 is a perfect tree; the paper
 parses point clouds into trees with a segmentation network, we compare the decoded tree
 itself). Codes of stored shapes are their posterior means.
 
@@ -15,7 +15,7 @@ itself). Codes of stored shapes are their posterior means.
 - ``reconstruction`` (Table 1): decode each test shape's own codes; the ground truth is
   the stored registered part meshes (the shape as the network was given it).
 - ``generation``: ``n`` samples of ``z_s, z_g`` from the prior (by default the Gaussian
-  fitted to the training codes, or the paper's ``N(0, I)``: :mod:`dsgnet.prior`) against the test shapes:
+  fitted to the training codes, or the paper's ``N(0, I)``: :mod:`dsgnet.apps.prior`) against the test shapes:
   coverage and quality (StructureNet's, lower is better) under CD and under HIS.
 
 A decode with no parts has no points: it is counted (``empty``) and left out of the means.
@@ -30,10 +30,10 @@ import numpy as np
 
 from acapkit import metrics
 from acapkit.errors import InputError
-from acapkit.template import get_template
-from acapkit.treedist import tree_score
+from acapkit.geometry.template import get_template
+from acapkit.parts.tree_distance import tree_score
 from dsgnet.apps import decoded_geometry, synchair_pair, synchair_truth
-from dsgnet.prior import fit_prior, prior_codes
+from dsgnet.apps.prior import fit_prior, prior_codes
 
 BENCHMARKS = ("synchair-mix", "reconstruction", "generation")
 POINTS = 2048

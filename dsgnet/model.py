@@ -24,7 +24,7 @@ The paper's section 3, processed a whole batch at a time, level by level:
   codes pulled to ``(S_A, G_B)``, and ``A' = (S_C, G_A)``, ``B' = (S_B, G_C)`` are
   reconstructed against A and B.
 
-:mod:`dsgnet.reference` walks the same blocks one node at a time, as the authors' code
+:mod:`dsgnet.recursive` walks the same blocks one node at a time, as the authors' code
 does; the tests check that both give the same losses and gradients.
 """
 
@@ -37,9 +37,8 @@ from scipy.optimize import linear_sum_assignment
 from torch import nn
 from torch.nn import functional as F
 
-from dsgnet.acap_torch import ACAPDecoder
 from dsgnet.data import EDGE_TYPES
-from dsgnet.modules import (
+from dsgnet.nn import (
     BoxHead,
     ChildDecoder,
     ChildEncoder,
@@ -55,6 +54,7 @@ from dsgnet.modules import (
     unpooled_squared_error,
     world_size,
 )
+from dsgnet.nn.acap_decode import ACAPDecoder
 
 #: Loss weights: StructureNet's for the structure terms, the paper's 100 for geometry, the
 #: authors' 0.001 for KL.
@@ -87,7 +87,7 @@ class Config:
     edges: bool = True  # False: the paper's "without edges" ablation (no relations anywhere)
     cycle: bool = True  # False: the "without cycle disentanglement" ablation
     part_vae: bool = True  # the part VAE's own reconstruction and KL terms (Eq. 1); False: the code only
-    latent_norm: bool = True  # batch-normalised code means (dsgnet.modules.LatentNorm)
+    latent_norm: bool = True  # batch-normalised code means (dsgnet.nn.LatentNorm)
     # Scale of the gradient the geometry terms send into the structure features through the
     # part VAE's condition (0: none); see docs/dsgnet.md, "Why every tree came out the same".
     structure_grad_geometry: float = 0.0
@@ -176,7 +176,7 @@ class DSGNet(nn.Module):
     def part_features(self, batch):
         """The batch's ACAP features normalised and vertex-major: ``(P, V, 9) -> (V, P, 9)``.
 
-        The layout of the part VAE (see :class:`~dsgnet.modules.VertexOperator`), made
+        The layout of the part VAE (see :class:`~dsgnet.nn.VertexOperator`), made
         in one pass: ``x / std - mean / std`` written straight into the transposed layout.
         """
         x = batch.features.transpose(0, 1)
@@ -186,7 +186,7 @@ class DSGNet(nn.Module):
 
     def part_targets(self, batch):
         """The batch's :meth:`part_features` as the part VAE's losses and Enc_PG read them
-        (:class:`~dsgnet.modules.PartTargets`, at the coarse vertices)."""
+        (:class:`~dsgnet.nn.PartTargets`, at the coarse vertices)."""
         return self.pyramid.targets(self.part_features(batch))
 
     def denormalize(self, features):
@@ -345,7 +345,7 @@ class DSGNet(nn.Module):
     def decode_leaf_geometry(self, geometry, structure, output="vertices"):
         """Dec_PG: ``(n, feat), (n, feat) -> (V, n, 9)`` normalised vertex-major features, ``(n, 3)`` centres.
 
-        ``output`` (:class:`~dsgnet.modules.PartDecoder`): ``"pooled"``, the features as
+        ``output`` (:class:`~dsgnet.nn.PartDecoder`): ``"pooled"``, the features as
         Enc_PG's first layer pools them, ``(2 Vc, n, 9)``, for re-encoding without the full
         resolution; ``"coarse"``, ``a`` ``(2 Vc, n, 9)`` with ``X = pyramid.unpool a``, for the losses.
         """
@@ -422,14 +422,14 @@ class DSGNet(nn.Module):
                      for sampler, root in ((self.struct_sampler, s_root), (self.geom_sampler, g_root)))  # fmt: skip
 
     def set_low_precision(self, enabled):
-        """Training products of the part VAE's widest layers in bfloat16 (:class:`~dsgnet.modules.WideLinear`)."""
+        """Training products of the part VAE's widest layers in bfloat16 (:class:`~dsgnet.nn.WideLinear`)."""
         for module in self.modules():
             if isinstance(module, WideLinear):
                 module.low_precision = bool(enabled)
 
     @torch.no_grad()
     def calibrate_latent_norm(self, batches):
-        """Set the samplers' :class:`~dsgnet.modules.LatentNorm` statistics to the exact
+        """Set the samplers' :class:`~dsgnet.nn.LatentNorm` statistics to the exact
         moments of the code means over ``batches`` (TreeBatch iterable), as precise BN does.
 
         Training keeps running averages, which trail the weights: on an overfit run the

@@ -1,6 +1,6 @@
 """A trained run, loaded: the model, its vocabulary and the shard set it trained on.
 
-:func:`load_run` reads a run folder written by :class:`dsgnet.train.Run`
+:func:`load_run` reads a run folder written by :class:`dsgnet.train.trainer.Run`
 (``config.json`` and ``checkpoint.pt``), rebuilds the network with the checkpoint's
 config and weights (the feature normalisation is in the state dict), and opens the
 shards named in ``config.json`` (or another copy of them, ``shards=``). Every problem a
@@ -16,14 +16,14 @@ import numpy as np
 import torch
 
 from acapkit.errors import InputError
-from acapkit.fileio import read_json
-from acapkit.semantics import load_semantics
+from acapkit.geometry.template import get_template
+from acapkit.io.atomic import read_json
+from acapkit.parts.semantics import load_semantics
 from acapkit.shards import open_shards
-from acapkit.template import get_template
-from dsgnet import checkpoint
 from dsgnet.data import Vocabulary, collate, shape_item
 from dsgnet.model import Config, DSGNet
-from dsgnet.train import CHECKPOINT
+from dsgnet.train import checkpoint
+from dsgnet.train.trainer import CHECKPOINT
 
 CONFIG = "config.json"
 

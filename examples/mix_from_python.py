@@ -16,7 +16,8 @@ import os
 
 import acapkit
 import dsgnet
-from acapkit import render, synchair
+from acapkit import render
+from acapkit.datasets import synchair
 
 
 def tiny_run(out, steps):

@@ -17,7 +17,8 @@ import time
 import numpy as np
 
 import acapkit
-from acapkit import procedural, render
+from acapkit import render
+from acapkit.datasets import procedural
 
 
 def main(argv=None):

@@ -20,7 +20,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 import acapkit
-from acapkit import render, synchair
+from acapkit import render
+from acapkit.datasets import synchair
 from pipelines.preprocess import preprocess
 
 

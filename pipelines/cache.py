@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from acapkit.fileio import read_json
+from acapkit.io.atomic import read_json
 from acapkit.shards import write_output
 
 

@@ -19,9 +19,9 @@ import numpy as np
 
 from acapkit import shards
 from acapkit.errors import InputError
-from acapkit.fileio import read_json
-from acapkit.partnet import find_result_file
-from acapkit.template import get_template
+from acapkit.geometry.template import get_template
+from acapkit.io.atomic import read_json
+from acapkit.parts.partnet import find_result_file
 from pipelines import executors
 from pipelines.cache import content_key
 from pipelines.stages import STAGES, Params, load_record, process_shape

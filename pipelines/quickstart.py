@@ -7,9 +7,11 @@ training and generated shapes (torch lives above this layer).
 
 import os
 
-from acapkit import render, shard_export, shards, synchair
+from acapkit import render, shards
+from acapkit.datasets import synchair
 from acapkit.demo import run_demo
-from acapkit.template import get_template
+from acapkit.geometry.template import get_template
+from acapkit.shards import export as shard_export
 from pipelines.preprocess import preprocess
 from pipelines.stages import Params
 

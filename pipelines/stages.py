@@ -12,12 +12,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from acapkit import acap, registration
+from acapkit import registration
 from acapkit.errors import InputError
-from acapkit.partnet import read_partnet
-from acapkit.parttree import MAX_CHILDREN, tree_to_structurenet, validate_tree
-from acapkit.relations import detect_relations
-from acapkit.template import get_template
+from acapkit.geometry import acap
+from acapkit.geometry.template import get_template
+from acapkit.parts.partnet import read_partnet
+from acapkit.parts.relations import detect_relations
+from acapkit.parts.tree import MAX_CHILDREN, tree_to_structurenet, validate_tree
 from pipelines.cache import StageCache, content_key, folder_key
 
 #: Bumped whenever a stage changes what it computes: old cache entries then miss.
@@ -38,8 +39,8 @@ class Params:
     registration : dict         :class:`acapkit.registration.Options` fields to override
     relation_samples : int      surface samples per part for relation detection
     repair : bool               clean and remesh each leaf before registering it
-                                (:func:`acapkit.repair.repair`, the ``[remesh]`` extra)
-    acap_encoding : str         :func:`acapkit.acap.encode`'s ``encoding``: ``"bounded"``
+                                (:func:`acapkit.geometry.repair.repair`, the ``[remesh]`` extra)
+    acap_encoding : str         :func:`acapkit.geometry.acap.encode`'s ``encoding``: ``"bounded"``
                                 (the fits corrected to decode back within
                                 ``acap.ROUND_TRIP_TOLERANCE``), ``"reference"`` (the
                                 authors' fits), ``"exact"``
@@ -196,7 +197,7 @@ def register_leaf(mesh, params, cache, source="part"):
     if hit is not None:
         return hit[0]["vertices"], hit[1]
     if params.repair:
-        from acapkit.repair import repair
+        from acapkit.geometry.repair import repair
 
         vertices, faces = repair(vertices, faces, source=source)
     result = registration.register(vertices, faces, options, source=source)

@@ -18,7 +18,7 @@ def rng():
 @pytest.fixture(scope="session")
 def synchair_shards(tmp_path_factory):
     """Shards of four SynChair shapes (two structures, two geometries each: 10 and 16 parts)."""
-    from acapkit import synchair
+    from acapkit.datasets import synchair
     from pipelines.preprocess import preprocess
     from pipelines.stages import Params
 
@@ -33,7 +33,7 @@ def synchair_shards(tmp_path_factory):
 def tiny_run(synchair_shards, tmp_path_factory):
     """The folder of a run trained for 2 steps with a narrow network (junk shapes, real files)."""
     from dsgnet.model import Config
-    from dsgnet.train import Options, Run
+    from dsgnet.train.trainer import Options, Run
 
     out = tmp_path_factory.mktemp("tiny") / "run"
     config = Config(feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(8, 4))

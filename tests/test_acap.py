@@ -2,9 +2,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from acapkit import acap, deform, meshio, rotations
 from acapkit.errors import InputError
-from acapkit.template import box_mesh, get_template
+from acapkit.geometry import acap, rotations
+from acapkit.geometry import deformations as deform
+from acapkit.geometry.template import box_mesh, get_template
+from acapkit.io import meshes as meshio
 from conftest import fixture_path
 
 T = get_template()

@@ -3,9 +3,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from acapkit import acap, deform  # noqa: E402
-from acapkit.template import box_mesh, get_template  # noqa: E402
-from dsgnet.acap_torch import ACAPDecoder, deformation_from_features  # noqa: E402
+from acapkit.geometry import acap  # noqa: E402
+from acapkit.geometry import deformations as deform
+from acapkit.geometry.template import box_mesh, get_template  # noqa: E402
+from dsgnet.nn.acap_decode import ACAPDecoder, deformation_from_features  # noqa: E402
 
 T = get_template()
 

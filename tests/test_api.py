@@ -30,27 +30,79 @@ def test_import_needs_no_torch():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def _imports(path):
+#: Each room's rank (docs/design.md, "Layers"): a module imports only from rooms of a lower rank
+#: or from its own room. Rooms are a package's first two levels ("acapkit.geometry").
+RANKS = {
+    "acapkit.errors": 0, "acapkit.typed": 0, "acapkit.version": 0, "acapkit.extras": 1,
+    "acapkit.io": 2, "acapkit.geometry": 3,
+    "acapkit.registration": 4, "acapkit.parts": 4, "acapkit.metrics": 4, "acapkit.render": 4,
+    "acapkit.shards": 5, "acapkit.datasets": 5,
+    "acapkit.api": 6, "acapkit.demo": 6, "acapkit.cli": 7, "acapkit": 8, "acapkit.__main__": 9,
+    "pipelines.cache": 10, "pipelines.executors": 10, "pipelines.stages": 11, "pipelines.preprocess": 12,
+    "pipelines.quickstart": 13, "pipelines.cli": 14, "pipelines": 15, "pipelines.__main__": 15,
+    "dsgnet.nn": 20, "dsgnet.data": 20, "dsgnet.model": 21, "dsgnet.recursive": 22, "dsgnet.train": 22,
+    "dsgnet.runs": 23, "dsgnet.apps": 24, "dsgnet.evaluate": 25, "dsgnet.api": 25, "dsgnet.demo": 26,
+    "dsgnet.cli": 27, "dsgnet": 28, "dsgnet.__main__": 29,
+}
+
+
+def _modules():
+    """{dotted module name: path} of the three packages."""
+    found = {}
+    for top in ("acapkit", "pipelines", "dsgnet"):
+        for folder, _, files in os.walk(os.path.join(ROOT, top)):
+            for name in files:
+                if name.endswith(".py"):
+                    path = os.path.join(folder, name)
+                    dotted = os.path.relpath(path, ROOT)[:-3].replace(os.sep, ".")
+                    found[dotted.removesuffix(".__init__")] = path
+    return found
+
+
+def _imports(path, modules, top_level_only=False):
+    """The project modules a file imports (``from a import b``: a.b where it is a module, else a)."""
     tree = ast.parse(open(path).read())
-    for node in ast.walk(tree):
+    nodes = tree.body if top_level_only else ast.walk(tree)
+    for node in nodes:
         if isinstance(node, ast.Import):
-            yield from (alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            yield node.module
+            yield from (alias.name for alias in node.names if alias.name in modules)
+        elif isinstance(node, ast.ImportFrom) and node.module in modules:
+            for alias in node.names:
+                yield f"{node.module}.{alias.name}" if f"{node.module}.{alias.name}" in modules else node.module
+
+
+def _room(module):
+    parts = module.split(".")
+    return ".".join(parts[:2]) if len(parts) > 1 else parts[0]
 
 
 def test_layers_point_down():
-    """acapkit imports nothing from pipelines or dsgnet; acap.py and template.py not each other."""
-    for folder, _, files in os.walk(os.path.join(ROOT, "acapkit")):
-        for name in files:
-            if name.endswith(".py"):
-                path = os.path.join(folder, name)
-                bad = [m for m in _imports(path) if m.split(".")[0] in ("pipelines", "dsgnet")]
-                assert not bad, (path, bad)
-    assert "acapkit.template" not in set(_imports(os.path.join(ROOT, "acapkit", "acap.py")))
-    for name in os.listdir(os.path.join(ROOT, "pipelines")):
-        if name.endswith(".py"):
-            assert not [m for m in _imports(os.path.join(ROOT, "pipelines", name)) if m.startswith("dsgnet")]
+    """No import, at the top or inside a function, points to a room of a higher rank."""
+    modules = _modules()
+    assert {_room(m) for m in modules} <= set(RANKS), {_room(m) for m in modules} - set(RANKS)
+    for module, path in modules.items():
+        for target in set(_imports(path, modules)):
+            if _room(target) != _room(module):
+                assert RANKS[_room(target)] < RANKS[_room(module)], (module, target)
+    assert "acapkit.geometry.template" not in set(_imports(modules["acapkit.geometry.acap"], modules))
+
+
+def test_no_import_circles():
+    modules = _modules()
+    graph = {m: set(_imports(p, modules, top_level_only=True)) - {m} for m, p in modules.items()}
+    state = {}
+
+    def visit(module, path):
+        state[module] = "open"
+        for target in graph[module]:
+            assert state.get(target) != "open", " -> ".join(path + [target])
+            if target not in state:
+                visit(target, path + [target])
+        state[module] = "done"
+
+    for module in graph:
+        if module not in state:
+            visit(module, [module])
 
 
 def test_encode_decode_round_trip_at_the_top():

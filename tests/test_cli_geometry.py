@@ -3,10 +3,11 @@ import json
 import numpy as np
 from test_reliability_cli import invoke
 
-from acapkit import acap, meshio
 from acapkit.cli import main
 from acapkit.demo import demo_part
-from acapkit.template import get_template
+from acapkit.geometry import acap
+from acapkit.geometry.template import get_template
+from acapkit.io import meshes as meshio
 from conftest import fixture_path
 
 T = get_template()

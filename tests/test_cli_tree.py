@@ -8,7 +8,7 @@ from partnet_shapes import chair_hierarchy, leaf, leg_base, write_chair
 from test_reliability_cli import invoke
 
 from acapkit.cli import main
-from acapkit.parttree import read_structurenet
+from acapkit.parts.tree import read_structurenet
 
 EXAMPLE = os.path.join(os.path.dirname(__file__), "fixtures", "structurenet_chair.json")
 

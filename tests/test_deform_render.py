@@ -1,8 +1,9 @@
 import numpy as np
 from PIL import Image
 
-from acapkit import deform, render
-from acapkit.template import get_template
+from acapkit import render
+from acapkit.geometry import deformations as deform
+from acapkit.geometry.template import get_template
 
 T = get_template()
 

@@ -10,13 +10,13 @@ import torch
 from click.testing import CliRunner
 
 from acapkit import metrics
-from acapkit.parttree import read_structurenet
-from acapkit.template import get_template
-from acapkit.treedist import tree_score
+from acapkit.geometry.template import get_template
+from acapkit.parts.tree import read_structurenet
+from acapkit.parts.tree_distance import tree_score
 from dsgnet import apps
 from dsgnet import evaluate as ev
+from dsgnet.apps.postprocess import postprocess
 from dsgnet.cli import main
-from dsgnet.postprocess import postprocess
 from dsgnet.runs import load_run
 
 TINY = ["--max-parts", "4", "--max-depth", "1", "--threads", "2"]  # junk trees stay small

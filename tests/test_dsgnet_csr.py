@@ -1,4 +1,4 @@
-"""dsgnet.csr: the compiled sparse product against scipy's, and the bfloat16 wide layers."""
+"""dsgnet.nn.sparse_matmul: the compiled sparse product against scipy's, and the bfloat16 wide layers."""
 
 import contextlib
 
@@ -7,8 +7,8 @@ import pytest
 import torch
 from scipy import sparse
 
-from dsgnet import csr
-from dsgnet.modules import MeshPyramid, WideLinear
+from dsgnet.nn import MeshPyramid, WideLinear
+from dsgnet.nn import sparse_matmul as csr
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])

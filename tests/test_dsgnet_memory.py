@@ -1,4 +1,4 @@
-"""dsgnet.memory: freed blocks stay on the heap, so the next large tensor faults in no pages."""
+"""dsgnet.train.allocator: freed blocks stay on the heap, so the next large tensor faults in no pages."""
 
 import resource
 import subprocess
@@ -27,8 +27,8 @@ def _faults_of_fresh_tensors(n_bytes, rounds=3):
 def _faults_in_a_fresh_process(retain):
     """The faults of :func:`_faults_of_fresh_tensors` in a new interpreter, as a training process starts."""
     here = __file__.rsplit("/", 1)[0]
-    script = (f"import sys; sys.path.insert(0, {here!r}); import test_dsgnet_memory as t; from dsgnet import memory; "
-              f"assert memory.retain_freed_memory() if {retain} else True; print(t._faults_of_fresh_tensors({_MIB64}))")
+    script = (f"import sys; sys.path.insert(0, {here!r}); import test_dsgnet_memory as t; from dsgnet.train import allocator; "
+              f"assert allocator.retain_freed_memory() if {retain} else True; print(t._faults_of_fresh_tensors({_MIB64}))")
     return int(subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout)
 
 

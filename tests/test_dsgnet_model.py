@@ -8,10 +8,10 @@ import torch
 
 from acapkit.errors import InputError
 from acapkit.shards import open_shards
-from dsgnet import reference
+from dsgnet import recursive as reference
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import PART_TERMS, Config, DSGNet, _pair_parts, match_children, matching_cost
-from dsgnet.modules import (
+from dsgnet.nn import (
     LatentNorm,
     MeshConv,
     MeshPyramid,
@@ -23,7 +23,7 @@ from dsgnet.modules import (
     scatter_max,
     unpooled_squared_error,
 )
-from dsgnet.train import pair_items
+from dsgnet.train.trainer import pair_items
 
 
 @pytest.fixture(scope="module")
@@ -220,7 +220,7 @@ def test_latent_norm_standardises_the_batch_and_keeps_running_statistics():
 
 
 def test_pooling_interpolates_linear_fields_exactly():
-    from acapkit.template import box_mesh, get_template
+    from acapkit.geometry.template import box_mesh, get_template
 
     down, up = grid_pooling()
     fine, coarse = get_template().vertices, box_mesh(15)[0]

@@ -8,8 +8,9 @@ import torch
 from click.testing import CliRunner
 
 from acapkit.errors import InputError
-from dsgnet import api, apps, prior
+from dsgnet import api, apps
 from dsgnet import evaluate as ev
+from dsgnet.apps import prior
 from dsgnet.cli import main
 from dsgnet.runs import load_run, seeded_normal
 
@@ -91,7 +92,7 @@ def test_generation_benchmark_reports_its_prior(run):
 
 
 def test_cli_prior_choices_are_the_modules():
-    import dsgnet.cli_apps as cli_apps
+    import dsgnet.cli.apps as cli_apps
 
     assert tuple(cli_apps.prior_option(lambda: None).__click_params__[0].type.choices) == prior.PRIORS
 

@@ -12,7 +12,7 @@ from dsgnet.cli import main
 from dsgnet.data import collate
 from dsgnet.model import Config
 from dsgnet.runs import load_run
-from dsgnet.train import Options, Run, batch_indices, read_metrics
+from dsgnet.train.trainer import Options, Run, batch_indices, read_metrics
 
 FAST = dict(batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8, cycle_after=1)
 
@@ -52,8 +52,8 @@ def test_stopped_and_resumed_run_ends_like_an_uninterrupted_one(synchair_shards,
 
 def test_precision_chooses_the_wide_layers_products_and_is_recorded(synchair_shards, tmp_path):
     from acapkit.errors import InputError
-    from dsgnet.modules import WideLinear
-    from dsgnet.train import resolve_precision
+    from dsgnet.nn import WideLinear
+    from dsgnet.train.trainer import resolve_precision
 
     assert resolve_precision("auto", "cuda") == "float32" and resolve_precision("float32", "cpu") == "float32"
     with pytest.raises(InputError, match="--precision"):

@@ -11,9 +11,9 @@ import pytest
 from click.testing import CliRunner
 
 import acapkit
-from acapkit import procedural
 from acapkit.cli import main
 from acapkit.cli.progress import Progress
+from acapkit.datasets import procedural
 
 
 def test_progress_writes_a_line_per_tenth_off_a_terminal(monkeypatch):
@@ -66,8 +66,8 @@ def _soup(vertices, faces):
 
 REPAIR_CHECK = r"""
 import numpy as np
-from acapkit import procedural
-from acapkit.repair import repair
+from acapkit.datasets import procedural
+from acapkit.geometry.repair import repair
 
 def soup(vertices, faces):
     return vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
@@ -171,7 +171,7 @@ try:
 except acapkit.MissingExtra as exc:
     print("SKIP", exc)
     raise SystemExit(0)
-from acapkit.view import show
+from acapkit.render.window import show
 shown = []
 o3d.visualization.draw_geometries = lambda geometries, **kw: shown.append((geometries, kw))
 os.environ["DISPLAY"] = ":0"

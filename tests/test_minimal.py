@@ -15,7 +15,7 @@ for name in ("torch", "pymeshlab", "open3d", "tensorboard", "distributed", "tqdm
     sys.modules[name] = None
 import numpy as np
 import acapkit
-from acapkit import procedural
+from acapkit.datasets import procedural
 t = acapkit.template()
 reg = acapkit.register(*procedural.cylinder(), options=acapkit.Options(levels=((15, 4, 2.0, 0.1), (30, 2, 0.3, 0.1))))
 features = acapkit.encode(reg.vertices)

@@ -3,8 +3,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from acapkit.errors import InputError
-from acapkit.obb import UNIT_CORNERS, Box, canonical_frame, fit_obb, hull_points, pca_obb, sorted_unique
-from acapkit.template import get_template
+from acapkit.geometry.boxes import UNIT_CORNERS, Box, canonical_frame, fit_obb, hull_points, pca_obb, sorted_unique
+from acapkit.geometry.template import get_template
 
 
 def random_box(rng):

@@ -6,10 +6,10 @@ import pytest
 from partnet_shapes import LEG_CENTERS, chair_hierarchy, leaf, leg_base, node, seat_vertices, write_chair
 
 from acapkit.errors import InputError, MeshReadError
-from acapkit.obb import fit_obb
-from acapkit.partnet import find_result_file, read_partnet, read_shape
-from acapkit.parttree import validate_tree
-from acapkit.relations import detect_relations
+from acapkit.geometry.boxes import fit_obb
+from acapkit.parts.partnet import find_result_file, read_partnet, read_shape
+from acapkit.parts.relations import detect_relations
+from acapkit.parts.tree import validate_tree
 
 EXAMPLE = os.path.join(os.path.dirname(__file__), "fixtures", "structurenet_chair.json")
 
@@ -152,7 +152,7 @@ def test_read_shape_dispatches_on_folder_or_file(tmp_path):
 def test_obj_files_are_read_in_file_order(tmp_path, text, vertices, faces):
     import trimesh
 
-    from acapkit.meshio import load_mesh
+    from acapkit.io.meshes import load_mesh
 
     path = tmp_path / "part.obj"
     path.write_text(text)
@@ -177,7 +177,7 @@ def test_obj_files_are_read_in_file_order(tmp_path, text, vertices, faces):
     ],
 )
 def test_bad_obj_files_name_the_file_and_reason(tmp_path, text, reason):
-    from acapkit.meshio import load_mesh
+    from acapkit.io.meshes import load_mesh
 
     path = tmp_path / "bad.obj"
     path.write_text(text)

@@ -7,8 +7,9 @@ import pytest
 import trimesh
 
 from acapkit.errors import InputError
-from acapkit.obb import Box, fit_obb
-from acapkit.parttree import (
+from acapkit.geometry.boxes import Box, fit_obb
+from acapkit.parts.semantics import load_semantics
+from acapkit.parts.tree import (
     CHECKS,
     Edge,
     PartNode,
@@ -23,7 +24,6 @@ from acapkit.parttree import (
     validate_tree,
     write_structurenet,
 )
-from acapkit.semantics import load_semantics
 
 EXAMPLE = os.path.join(os.path.dirname(__file__), "fixtures", "structurenet_chair.json")
 

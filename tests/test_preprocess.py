@@ -9,9 +9,10 @@ import pytest
 from partnet_shapes import write_chair
 from test_reliability_cli import invoke
 
-from acapkit import acap, shards
+from acapkit import shards
 from acapkit.cli import main
-from acapkit.template import get_template
+from acapkit.geometry import acap
+from acapkit.geometry.template import get_template
 from pipelines import cli as preprocess_cli
 from pipelines import preprocess as pp
 from pipelines.cli import WRITE_FAILED
@@ -23,8 +24,9 @@ FAST = Params(registration={"report_samples": 2000, "samples": 8000}, relation_s
 
 def template_chair(folder, bend=0.0):
     """A PartNet chair whose leaf OBJs have the template's topology (as SynChair's)."""
-    from acapkit import deform, meshio
-    from acapkit.obb import Box
+    from acapkit.geometry import deformations as deform
+    from acapkit.geometry.boxes import Box
+    from acapkit.io import meshes as meshio
 
     write_chair(folder)
     hierarchy = json.load(open(os.path.join(folder, "result_after_merging.json")))

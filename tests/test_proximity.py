@@ -1,10 +1,10 @@
-"""libigl's exact distances (acapkit.proximity.MeshDistance) against the numpy oracle."""
+"""libigl's exact distances (acapkit.geometry.proximity.MeshDistance) against the numpy oracle."""
 
 import numpy as np
 import pytest
 
-from acapkit import procedural
-from acapkit.proximity import (
+from acapkit.datasets import procedural
+from acapkit.geometry.proximity import (
     MeshDistance,
     closest_points_on_mesh,
     points_to_mesh_distance,

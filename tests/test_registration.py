@@ -4,11 +4,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from acapkit import meshio, obb, procedural, registration
+from acapkit import registration
 from acapkit.cli import main
+from acapkit.datasets import procedural
 from acapkit.errors import InputError
-from acapkit.sample import sample_surface
-from acapkit.template import get_template
+from acapkit.geometry import boxes as obb
+from acapkit.geometry.sampling import sample_surface
+from acapkit.geometry.template import get_template
+from acapkit.io import meshes as meshio
 
 T = get_template()
 FAST = registration.Options(report_samples=4000)

@@ -6,9 +6,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from acapkit import acap, meshio, obb, procedural, registration, rotations
+from acapkit import registration
 from acapkit.cli import main
-from acapkit.template import get_template
+from acapkit.datasets import procedural
+from acapkit.geometry import acap, rotations
+from acapkit.geometry import boxes as obb
+from acapkit.geometry.template import get_template
+from acapkit.io import meshes as meshio
 
 T = get_template()
 FAST = registration.Options(report_samples=4000)
@@ -75,7 +79,7 @@ def test_eroded_profile_puts_the_l_arm_top_between_its_slabs():
     # the arm's top face (y = 0.04 of the 0.3 leg) lies on a slab boundary at 240 slabs
     # (4/30 of the height): all its samples fell into the leg's first slab, so the arm came
     # out a slab (1.25 mm) higher than it is; eroded, the leg above it is the leg's width
-    from acapkit.sample import sample_surface
+    from acapkit.geometry.sampling import sample_surface
 
     v, f = procedural.l_bracket()
     centre = np.array([0.125, 0.15, 0.025])
@@ -109,7 +113,7 @@ def test_sharp_edge_points_lie_on_a_box_edges_only():
 
 
 def test_fused_fold_test_matches_the_general_one(rng):
-    from acapkit import acap
+    from acapkit.geometry import acap
 
     for segments in (15, 30):
         level = registration._level(segments)
@@ -266,7 +270,7 @@ def test_t_soup_registers_without_folds_from_its_profile():
 def test_quality_report_measures_a_soup_against_the_union_boundary():
     v, f = procedural.t_soup()
     inside = registration._inside_material  # the report leaves out what this finds
-    from acapkit.sample import sample_surface
+    from acapkit.geometry.sampling import sample_surface
 
     b, faces = sample_surface(v, f, 4000, 1, return_faces=True)
     normals = registration._face_normals(v, f)  # trimesh's boxes face outward
@@ -294,7 +298,7 @@ def test_quality_report_measures_a_soup_against_the_union_boundary():
 
 def test_profile_placement_follows_the_cross_sections_without_folds():
     v, f = procedural.t_soup()
-    from acapkit.sample import sample_surface
+    from acapkit.geometry.sampling import sample_surface
 
     samples = sample_surface(v - [0.0, -0.125, 0.0], f, 20000, 0)  # centred on its box
     place = registration._profile_placement(samples, np.eye(3), np.array([0.3, 0.29, 0.05]), 1)

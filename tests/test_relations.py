@@ -6,9 +6,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from acapkit.parttree import read_structurenet, tree_from_structurenet
-from acapkit.proximity import closest_points_on_triangles, points_to_mesh_distance
-from acapkit.relations import (
+from acapkit.geometry.proximity import closest_points_on_triangles, points_to_mesh_distance
+from acapkit.geometry.sampling import sample_surface, surface_centroid
+from acapkit.parts.relations import (
     apply_symmetry,
     detect_relations,
     invert_symmetry,
@@ -17,7 +17,7 @@ from acapkit.relations import (
     symmetry_candidates,
     symmetry_chamfer,
 )
-from acapkit.sample import sample_surface, surface_centroid
+from acapkit.parts.tree import read_structurenet, tree_from_structurenet
 
 EXAMPLE = os.path.join(os.path.dirname(__file__), "fixtures", "structurenet_chair.json")
 SQUARE = [(0.4, 0.4), (-0.4, 0.4), (-0.4, -0.4), (0.4, -0.4)]
@@ -271,7 +271,7 @@ def test_detection_is_deterministic_and_round_trips():
         data = json.load(fh)
     first = detect_relations(tree_from_structurenet(data))
     second = detect_relations(tree_from_structurenet(data))
-    from acapkit.parttree import tree_to_structurenet
+    from acapkit.parts.tree import tree_to_structurenet
 
     written = tree_to_structurenet(first)
     assert written == tree_to_structurenet(second)
@@ -281,7 +281,7 @@ def test_detection_is_deterministic_and_round_trips():
 @pytest.mark.parametrize("gap_factor", [0.5, 0.95, 1.05, 1.5, 2.5])
 def test_fast_adjacency_gives_the_refinement_answer(rng, gap_factor):
     # two remeshed, unevenly triangulated plates a near-threshold gap apart, off-axis
-    from acapkit import relations
+    from acapkit.parts import relations
 
     turn = Rotation.from_rotvec(rng.normal(size=3) * 0.3).as_matrix()
     plate = trimesh.creation.box(extents=(0.4, 0.05, 0.3)).subdivide().subdivide()
@@ -297,7 +297,7 @@ def test_fast_adjacency_gives_the_refinement_answer(rng, gap_factor):
 
 
 def test_chamfer_with_a_limit_is_exact_below_it_and_a_bound_above(rng):
-    from acapkit import relations
+    from acapkit.parts import relations
 
     leg = box((0.05, 0.4, 0.05))
     a = relations._make_part(leg, 0.2, 512, 0)

@@ -10,8 +10,8 @@ torch = pytest.importorskip("torch")
 from test_reliability_cli import error_line, invoke  # noqa: E402
 
 from acapkit.errors import InputError  # noqa: E402
-from dsgnet import checkpoint  # noqa: E402
 from dsgnet.cli import main  # noqa: E402
+from dsgnet.train import checkpoint  # noqa: E402
 
 STATE = {"model": {"w": torch.arange(1000, dtype=torch.float32)}, "config": {"latent": 8}, "labels": ["chair"]}
 

@@ -11,10 +11,11 @@ import traceback
 import numpy as np
 from click.testing import CliRunner
 
-from acapkit import acap, meshio
 from acapkit.cli import main
 from acapkit.demo import demo_part
-from acapkit.template import get_template
+from acapkit.geometry import acap
+from acapkit.geometry.template import get_template
+from acapkit.io import meshes as meshio
 
 T = get_template()
 

@@ -8,9 +8,9 @@ from test_reliability_cli import error_line, invoke
 
 from acapkit.cli import main
 from acapkit.errors import InputError
-from acapkit.partnet import read_shape
-from acapkit.parttree import MAX_DEPTH, read_structurenet
-from acapkit.treedist import read_tree
+from acapkit.parts.partnet import read_shape
+from acapkit.parts.tree import MAX_DEPTH, read_structurenet
+from acapkit.parts.tree_distance import read_tree
 
 
 def chain(depth):

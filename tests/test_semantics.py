@@ -3,7 +3,7 @@ import os
 import pytest
 
 from acapkit.errors import InputError
-from acapkit.semantics import CATEGORIES, guess_category, load_semantics, parse_semantics, read_semantics
+from acapkit.parts.semantics import CATEGORIES, guess_category, load_semantics, parse_semantics, read_semantics
 
 REFERENCE = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference", "part_semantics")
 

@@ -11,14 +11,17 @@ import numpy as np
 import pytest
 from test_reliability_cli import invoke
 
-from acapkit import acap, deform, meshio, render, rotations, shards
+from acapkit import render, shards
 from acapkit.cli import main
-from acapkit.dsgnet_import import hash_split
 from acapkit.errors import InputError
-from acapkit.parttree import PartNode, PartTree, compute_boxes, tree_to_structurenet
-from acapkit.semantics import load_semantics
-from acapkit.shard_export import decode_errors
-from acapkit.template import get_template
+from acapkit.geometry import acap, rotations
+from acapkit.geometry import deformations as deform
+from acapkit.geometry.template import get_template
+from acapkit.io import meshes as meshio
+from acapkit.parts.semantics import load_semantics
+from acapkit.parts.tree import PartNode, PartTree, compute_boxes, tree_to_structurenet
+from acapkit.shards.authors import hash_split
+from acapkit.shards.export import decode_errors
 
 T = get_template()
 CHAIR = load_semantics("Chair")

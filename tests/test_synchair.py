@@ -7,17 +7,18 @@ import pytest
 from click.testing import CliRunner
 from PIL import Image
 
-from acapkit import acap, deform
-from acapkit import synchair as sc
 from acapkit.cli import main
-from acapkit.meshio import load_mesh
-from acapkit.partnet import read_partnet
-from acapkit.parttree import MAX_CHILDREN, validate_tree, walk
-from acapkit.proximity import points_to_mesh_distance
-from acapkit.relations import detect_relations
-from acapkit.semantics import load_semantics
-from acapkit.template import box_mesh, get_template
-from acapkit.treedist import tree_distance
+from acapkit.datasets import synchair as sc
+from acapkit.geometry import acap
+from acapkit.geometry import deformations as deform
+from acapkit.geometry.proximity import points_to_mesh_distance
+from acapkit.geometry.template import box_mesh, get_template
+from acapkit.io.meshes import load_mesh
+from acapkit.parts.partnet import read_partnet
+from acapkit.parts.relations import detect_relations
+from acapkit.parts.semantics import load_semantics
+from acapkit.parts.tree import MAX_CHILDREN, validate_tree, walk
+from acapkit.parts.tree_distance import tree_distance
 
 SEMANTICS = load_semantics("SynChair")
 

@@ -1,7 +1,8 @@
 import numpy as np
 
-from acapkit import meshio, topology
-from acapkit.template import N_FACES, N_VERTICES, box_mesh, get_template
+from acapkit.geometry import topology
+from acapkit.geometry.template import N_FACES, N_VERTICES, box_mesh, get_template
+from acapkit.io import meshes as meshio
 from conftest import fixture_path
 
 
@@ -48,8 +49,8 @@ def test_small_box_mesh_counts():
 
 
 def test_template_shares_the_one_acap_factorisation():
-    """acap.py builds the box's reference from acapkit.cube; the template's is that same object."""
-    from acapkit import acap, cube
+    """acap.py builds the box's reference from acapkit.geometry.cube; the template's is that same object."""
+    from acapkit.geometry import acap, cube
 
     t = get_template()
     assert t.acap is acap.as_reference(None) is acap.as_reference(t)

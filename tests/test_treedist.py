@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from acapkit.errors import InputError
-from acapkit.treedist import check_tree, read_tree, tree_distance, tree_score, tree_size
+from acapkit.parts.tree_distance import check_tree, read_tree, tree_distance, tree_score, tree_size
 
 EXAMPLE = os.path.join(os.path.dirname(__file__), "fixtures", "structurenet_chair.json")
 

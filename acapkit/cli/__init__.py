@@ -1,12 +1,12 @@
 """The ``acapkit`` command line.
 
-Commands are thin: parse, call one library function, print. Each topic adds its
-commands to :data:`main` in its own module, imported below.
+Commands are thin: parse, call one library function, print. Each topic defines its
+commands in its own module; :data:`main` gathers them.
 
 Commands that compose several layers (``preprocess`` and ``demo`` run the staged
 pipeline) live in the layer above, :mod:`pipelines`, and join this group through the
 ``acapkit.commands`` entry-point group of the installed metadata: acapkit never imports
-them by name, so the layers still point down (DESIGN.md) while ``acapkit preprocess``
+them by name, so the layers still point down (docs/design.md) while ``acapkit preprocess``
 and ``python -m acapkit preprocess`` work as one command line.
 """
 
@@ -15,7 +15,8 @@ from importlib import metadata
 
 import click
 
-from acapkit import __version__
+from acapkit.cli import geometry, register, shards, synchair, tree, view
+from acapkit.version import __version__
 
 #: Entry-point group through which other installed packages add commands.
 PLUGIN_GROUP = "acapkit.commands"
@@ -49,5 +50,5 @@ def main():
     """
 
 
-# Register commands: each module attaches its commands to `main`.
-from acapkit.cli import geometry, register, shards, synchair, tree, view  # noqa: E402,F401
+for _command in (geometry.template, geometry.obb_command, geometry.encode, geometry.decode, register.register, shards.inspect, shards.export, shards.import_dsgnet_command, synchair.synchair_command, tree.tree, tree.tree_distance_command, view.view):
+    main.add_command(_command)

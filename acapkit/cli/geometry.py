@@ -6,11 +6,12 @@ import os
 import click
 import numpy as np
 
-from acapkit import acap, meshio, obb
-from acapkit.cli import main
 from acapkit.errors import InputError
-from acapkit.fileio import write_atomic
-from acapkit.template import get_template
+from acapkit.geometry import acap
+from acapkit.geometry import boxes as obb
+from acapkit.geometry.template import get_template
+from acapkit.io import meshes as meshio
+from acapkit.io.atomic import write_atomic
 
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
 
@@ -32,7 +33,7 @@ def _load_reference(path):
     return meshio.load_mesh(path)
 
 
-@main.command()
+@click.command()
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
               help="OBJ file to write.")
 @quiet_option
@@ -50,7 +51,7 @@ def template(output, quiet):
     say(quiet, f"wrote {output}: {t.n_vertices} vertices, {len(t.faces)} faces, sha256 {t.sha256[:12]}")
 
 
-@main.command(name="obb")
+@click.command(name="obb")
 @click.argument("meshes", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON object instead of plain numbers.")
 @click.option("--min-relative-size", default=obb.MIN_RELATIVE_SIZE, show_default=True,
@@ -81,7 +82,7 @@ def obb_command(meshes, as_json, min_relative_size, quiet):
         click.echo(f"volume {box.volume:.6g}", err=True)
 
 
-@main.command()
+@click.command()
 @click.argument("deformed", type=click.Path(dir_okay=False))
 @click.option("--reference", type=click.Path(dir_okay=False), default=None,
               help="Reference mesh with the same faces (default: the template box).")
@@ -128,7 +129,7 @@ def encode(deformed, reference, output, consistency, encoding, quiet):
     say(quiet, f"wrote {output}: features {features.shape}")
 
 
-@main.command()
+@click.command()
 @click.argument("features", type=click.Path(dir_okay=False))
 @click.option("--reference", type=click.Path(dir_okay=False), default=None,
               help="Reference mesh the features are relative to (default: the template box).")

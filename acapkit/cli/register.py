@@ -4,14 +4,14 @@ import json
 
 import click
 
-from acapkit import meshio, registration
-from acapkit.cli import main
+from acapkit import registration
 from acapkit.errors import AcapkitError
-from acapkit.fileio import write_atomic
-from acapkit.template import get_template
+from acapkit.geometry.template import get_template
+from acapkit.io import meshes as meshio
+from acapkit.io.atomic import write_atomic
 
 
-@main.command()
+@click.command()
 @click.argument("meshes", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="OBJ of the registered template (5402 vertices, template faces).")
@@ -41,7 +41,7 @@ def register(meshes, output, report_path, seed, repair, quiet):
     try:
         vertices, faces = meshio.load_union(meshes)
         if repair:
-            from acapkit.repair import repair as repair_mesh
+            from acapkit.geometry.repair import repair as repair_mesh
 
             vertices, faces = repair_mesh(vertices, faces, source=source)
         result = registration.register(vertices, faces, registration.Options(seed=seed), source=source)

@@ -6,14 +6,13 @@ import sys
 import click
 
 from acapkit import shards
-from acapkit.cli import main
 from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
 
 quiet_option = click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors and problems.")
 
 
-@main.command()
+@click.command()
 @click.argument("shards_dir", metavar="SHARDS", type=click.Path())
 @click.option("--verify/--no-verify", default=True, show_default=True,
               help="Check every shard file against the sha256 in manifest.json.")  # fmt: skip
@@ -96,7 +95,7 @@ def format_summary(path, header, manifest, stats, verified, problems):
     return "\n".join(lines)
 
 
-@main.command()
+@click.command()
 @click.argument("shards_dir", metavar="SHARDS", type=click.Path())
 @click.argument("shape_id")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Folder to write to.")
@@ -113,7 +112,7 @@ def export(shards_dir, shape_id, out_dir, fmt, registered, no_image, quiet):
     (coloured by its label), `<id>.<fmt>` (all parts), `<id>.png` and `<id>.json` (per
     part: label, colour, decode error against the registered vertices). About a second.
     """
-    from acapkit.shard_export import export_shape
+    from acapkit.shards.export import export_shape
 
     try:
         with shards.open_shards(shards_dir) as ds:
@@ -130,7 +129,7 @@ def export(shards_dir, shape_id, out_dir, fmt, registered, no_image, quiet):
         click.echo(f"decode vs registered vertices: max {result['decode_error_max']:.2e} of the part diagonal")
 
 
-@main.command("import-dsgnet")
+@click.command("import-dsgnet")
 @click.argument("input_dir", metavar="INPUT", type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Shard folder to write.")
 @click.option("--category", default="Chair", show_default=True, help="Semantics of the labels.")
@@ -153,7 +152,7 @@ def import_dsgnet_command(input_dir, out_dir, category, split, shapes_per_shard,
     skipped (exit code 1); the others are written. Each shape is decoded once to record
     how well its features reproduce partsV: about 3 ms per part.
     """
-    from acapkit.dsgnet_import import find_shapes, import_dsgnet
+    from acapkit.shards.authors import find_shapes, import_dsgnet
 
     try:
         progress = Progress(len(find_shapes(input_dir)), quiet, label="shapes")

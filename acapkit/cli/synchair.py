@@ -5,13 +5,12 @@ import time
 
 import click
 
-from acapkit import synchair
-from acapkit.cli import main
 from acapkit.cli.progress import Progress
+from acapkit.datasets import synchair
 from acapkit.errors import InputError
 
 
-@main.command("synchair")
+@click.command("synchair")
 @click.option("--out", "out_dir", required=True, help="Folder to write the shapes, the mesh pool and synchair.json to.")
 @click.option(
     "--structures",

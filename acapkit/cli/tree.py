@@ -5,14 +5,13 @@ import sys
 
 import click
 
-from acapkit.cli import main
 from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
-from acapkit.partnet import read_shape
-from acapkit.parttree import CHECKS, MAX_CHILDREN, format_tree, tree_to_structurenet, validate_tree
-from acapkit.relations import detect_relations
-from acapkit.semantics import CATEGORIES, read_semantics
-from acapkit.treedist import read_tree, tree_distance, tree_size
+from acapkit.parts.partnet import read_shape
+from acapkit.parts.relations import detect_relations
+from acapkit.parts.semantics import CATEGORIES, read_semantics
+from acapkit.parts.tree import CHECKS, MAX_CHILDREN, format_tree, tree_to_structurenet, validate_tree
+from acapkit.parts.tree_distance import read_tree, tree_distance, tree_size
 
 
 def _semantics_options(command):
@@ -41,7 +40,7 @@ def _semantics(category, semantics_file):
     return category
 
 
-@main.group()
+@click.group()
 def tree():
     """Part trees: show one, validate many (PartNet folders or StructureNet JSON)."""
 
@@ -126,7 +125,7 @@ def validate(paths, category, semantics_file, max_children, quiet):
         sys.exit(1)
 
 
-@main.command("tree-distance")
+@click.command("tree-distance")
 @click.argument("trees", nargs=-1, required=True, type=click.Path())
 @click.option("--quiet", "-q", is_flag=True, help="Print the mean only.")
 def tree_distance_command(trees, quiet):

@@ -2,11 +2,10 @@
 
 import click
 
-from acapkit.cli import main
 from acapkit.errors import AcapkitError
 
 
-@main.command()
+@click.command()
 @click.argument("target", type=click.Path(exists=False))
 @click.argument("shape_id", required=False)
 @click.option("--registered", is_flag=True,
@@ -22,7 +21,8 @@ def view(target, shape_id, registered, png, quiet):
     scene to a PNG instead. Under a second, plus the window's own start.
     """
     from acapkit import render
-    from acapkit.view import scene, show
+    from acapkit.render.window import show
+    from acapkit.shards.export import scene
 
     try:
         meshes, colors, title = scene(target, shape_id, registered)
