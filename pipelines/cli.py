@@ -10,7 +10,8 @@ from acapkit.cli.progress import Progress
 from acapkit.errors import InputError
 from acapkit.shards import WriteError
 from pipelines import executors
-from pipelines.preprocess import SHARD_MB, find_shapes, preprocess
+from pipelines.preprocess import SHARD_MB, preprocess
+from pipelines.splits import read_splits
 from pipelines.stages import ACAP_ENCODINGS, Params
 
 #: Exit status when an output cannot be written (sysexits' EX_IOERR); bad input exits 1.
@@ -25,8 +26,14 @@ WRITE_FAILED = 74
               help="Reuse finished work from OUT/.cache (resuming is the default; --no-resume drops it).")
 @click.option("--executor", type=click.Choice(executors.EXECUTORS), default="local", show_default=True)
 @click.option("--scheduler", default=None, help="Dask scheduler address (with --executor dask), e.g. tcp://host:8786.")
-@click.option("--category", default=None, help="Label set (Chair, Table, StorageFurniture, Lamp, SynChair) "
-              "[default: guessed from each shape's root].")
+@click.option("--category", default=None, help="Label set (Chair, Table, StorageFurniture, Lamp, SynChair), and "
+              "the shapes to write from a folder of several categories (the others are skipped) "
+              "[default: guessed from each shape's root; a folder of several categories is refused].")
+@click.option("--split", "split_paths", multiple=True, type=click.Path(exists=True),
+              help="Train/val/test split to use: a JSON file {\"train\": [ids], \"val\": [...], \"test\": [...]}, "
+              "an id list one id a line whose name starts with train, val or test (the authors' "
+              "train_no_other_less_than_10_parts.txt), or a folder of such lists; may be given several times. "
+              "Shapes not listed keep the default (a seeded hash: 3 in 4 train, else test).")
 @click.option("--shard-size-mb", "shard_mb", type=click.FloatRange(min=0, min_open=True), default=SHARD_MB,
               show_default=True, help="Start a new shard before a shape that would take the part arrays "
               "past this many MiB (at most 256 shapes per shard either way).")
@@ -40,12 +47,14 @@ WRITE_FAILED = 74
               "training shapes but generalised worse in one SynChair run (docs/benchmarks.md). A correction "
               "costs 0.05-0.2 s a part.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
-def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, shard_mb, repair,
-                       acap_encoding, quiet):
+def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, split_paths, shard_mb,
+                       repair, acap_encoding, quiet):
     """Turn PartNet-format shape folders into HDF5 shards for training.
 
     INPUT_DIR holds one folder per shape (result_after_merging.json or result.json plus
-    objs/), as PartNet and `acapkit synchair` write them. Stages per shape: read and fit
+    objs/ or textured_objs/), as PartNet, PartNet-Mobility and `acapkit synchair` write
+    them. A shard set holds one category: over a folder of several, --category chooses
+    which to write. Stages per shape: read and fit
     every node's OBB, filter (with reasons), register the template onto every leaf (a
     leaf that already has the template's topology is taken as is), encode ACAP
     features, detect relations. Writes OUT/shard-*.h5, OUT/manifest.json,
@@ -57,7 +66,8 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     parts (SynChair) cost milliseconds (about 0.2 s where a correction is tried).
 
     Exits 1 on bad input, 74 when an output cannot be written (a full disk): the work
-    finished so far is kept, and the same command resumes from it.
+    finished so far is kept, and the same command resumes from it. A second run into the
+    same OUT while one is writing it is refused.
     """
     if executor == "dask" and not scheduler:
         raise click.UsageError("--executor dask needs --scheduler ADDRESS")
@@ -68,16 +78,17 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
             require("pymeshlab", "remesh", "--repair")
         except MissingExtra as exc:
             raise click.ClickException(str(exc)) from None
+    bars = []  # made once the shapes to process are known
     try:
-        total = len(find_shapes(input_dir))
-        bar = Progress(total, quiet, label="shapes")
+        splits = read_splits(split_paths)
         params = Params(category=category, repair=repair, acap_encoding=acap_encoding)
         summary = preprocess(
             input_dir, out_dir, params, workers=workers, executor=executor, scheduler=scheduler,
-            progress=lambda outcome: bar.advance(),
-            log=None if quiet else (lambda line: bar.echo(line, err=True)), shard_mb=shard_mb, resume=resume,
+            progress=lambda outcome: bars[0].advance(),
+            log=None if quiet else (lambda line: bars[0].echo(line, err=True)), shard_mb=shard_mb, resume=resume,
+            splits=splits, on_start=lambda total: bars.append(Progress(total, quiet, label="shapes")),
         )  # fmt: skip
-        bar.done()
+        bars[0].done()
     except WriteError as exc:
         raise _WriteFailed(f"{exc}; finished work is kept: run again (--resume) once there is room") from None
     except InputError as exc:
@@ -111,6 +122,7 @@ def _print_summary(s, out_dir):
         ("written", f"{s['shapes_written']} ({s['parts_written']} parts, {s['shards']} shards)"),
         ("from cache", s["shapes_from_cache"]),
     ]
+    rows += [(f"skipped: {k}", v) for k, v in s.get("shapes_skipped", {}).items()]
     rows += [(f"rejected: {k}", v) for k, v in s["shapes_rejected"].items()]
     rows.append(("parts registered", f"{s['parts_registered']} (+{s['parts_template_topology']} template topology)"))
     if s["registration_chamfer_percentiles"]:

@@ -4,6 +4,11 @@ Every shape runs :func:`pipelines.stages.process_shape` on an executor; accepted
 are written into shards (:class:`acapkit.shards.ShardWriter`) from the stage cache, in
 shape-id order, so the output depends only on the inputs and parameters; rejections go
 to ``rejections.jsonl`` with their reasons; ``summary.json`` holds the run's figures.
+
+A shard set holds one category and its label set, so an input folder of several
+categories needs a chosen one (:func:`plan_shapes`); the others are skipped by their
+root's name, without reading their meshes. One run at a time writes an output folder
+(:func:`pipelines.outlock.output_lock`).
 """
 
 import dataclasses
@@ -21,9 +26,11 @@ from acapkit import shards
 from acapkit.errors import InputError
 from acapkit.geometry.template import get_template
 from acapkit.io.atomic import read_json
-from acapkit.parts.partnet import find_result_file
+from acapkit.parts.partnet import find_result_file, read_root_label
+from acapkit.parts.semantics import guess_category, load_semantics
 from pipelines import executors
 from pipelines.cache import content_key
+from pipelines.outlock import LOCK_FILE, output_lock
 from pipelines.stages import STAGES, Params, load_record, process_shape
 
 CACHE_DIR = ".cache"
@@ -32,7 +39,7 @@ CACHE_DIR = ".cache"
 MARKER = ".acapkit-preprocess"
 #: What a run writes into its output folder (names and patterns), besides the marker.
 OUTPUTS = ("manifest.json", "summary.json", "rejections.jsonl", CACHE_DIR, "shard-*.h5", ".staging-*", "*.tmp.*",
-           ".write-test.*")  # fmt: skip
+           ".write-test.*", LOCK_FILE)  # fmt: skip
 
 #: Default bound on a shard's part arrays: 512 MiB, about 2000 parts (float32).
 SHARD_MB = 512
@@ -53,6 +60,61 @@ def find_shapes(input_dir):
     return shapes
 
 
+def category_of(root_label):
+    """The category a root label stands for (``chair`` -> Chair), or the label itself when
+    no shipped category has it as its root (``sofa``)."""
+    try:
+        return guess_category(root_label)
+    except InputError:
+        return root_label
+
+
+def plan_shapes(input_dir, category=None):
+    """The shape folders a run processes, and those it skips for their category.
+
+    Only each hierarchy file's root name is read. A folder whose hierarchy cannot be read
+    is kept (reading it in full rejects it with the reason).
+
+    Parameters
+    ----------
+    input_dir : str
+    category : str or None    keep the shapes whose root is this category's; None: all,
+                              which must then be of one category
+
+    Returns
+    -------
+    folders : list of str                 sorted
+    skipped : list of (shape_id, category)
+
+    Raises
+    ------
+    InputError
+      No shape folders, an unknown category, no shape of ``category``, or, without
+      ``category``, shapes of several categories (named with their counts).
+    """
+    folders = find_shapes(input_dir)
+    roots = {folder: read_root_label(folder) for folder in folders}
+    if category is None:
+        counts = Counter(category_of(root) for root in roots.values() if root is not None)
+        if len(counts) > 1:
+            found = ", ".join(f"{name} {count}" for name, count in sorted(counts.items()))
+            raise InputError(input_dir, f"holds shapes of {len(counts)} categories ({found}): pass --category to "
+                                        "choose one (a shard set holds one category and its label set)")  # fmt: skip
+        return folders, []
+    wanted = load_semantics(category).root
+    keep = [f for f in folders if roots[f] in (wanted, None)]
+    skipped = [(_shape_id(f), category_of(roots[f])) for f in folders if roots[f] not in (wanted, None)]
+    if not keep:
+        found = Counter(name for _, name in skipped)
+        listed = ", ".join(f"{name} {count}" for name, count in sorted(found.items()))
+        raise InputError(input_dir, f"no {category} shapes (found {listed})")
+    return keep, skipped
+
+
+def _shape_id(folder):
+    return os.path.basename(os.path.normpath(folder))
+
+
 def synchair_index(input_dir):
     """``{shape_id: entry}`` from SynChair's ``synchair.json`` in ``input_dir``, or {}."""
     path = os.path.join(input_dir, "synchair.json")
@@ -64,7 +126,7 @@ def synchair_index(input_dir):
 def splits_for(shape_ids, given=None, seed=0):
     """Train/test split per shape id.
 
-    ``given`` (SynChair's own split) wins; otherwise a seeded hash of each id puts it in
+    ``given`` (a split file's, or SynChair's own split) wins; otherwise a seeded hash of each id puts it in
     train (3 in 4) or test, independently of which other shapes are present.
     """
     given = given or {}
@@ -113,12 +175,14 @@ def claim_output(out_dir):
 
 
 def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", scheduler=None,
-               progress=None, log=None, shard_mb=SHARD_MB, resume=True):  # fmt: skip
+               progress=None, log=None, shard_mb=SHARD_MB, resume=True, splits=None, on_start=None):  # fmt: skip
     """Preprocess every shape folder under ``input_dir`` into shards in ``out_dir``.
 
     Parameters
     ----------
-    params : Params, optional    stage parameters (default: :class:`Params` defaults)
+    params : Params, optional    stage parameters (default: :class:`Params` defaults);
+                                 ``params.category`` also chooses the shapes of a folder
+                                 of several categories (:func:`plan_shapes`)
     workers : int or None          local processes (default: all cores)
     executor : "local" or "dask"
     scheduler : str or Client       the Dask scheduler, for ``executor="dask"``
@@ -129,10 +193,17 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
                                     256 shapes, whatever their size
     resume : bool                   False drops the stage cache first (once the input was
                                     found and ``out_dir`` claimed, :func:`claim_output`)
+    splits : dict, optional         ``{shape_id: "train" | "val" | "test"}``
+                                    (:func:`pipelines.splits.read_splits`); shapes not in it
+                                    keep :func:`splits_for`'s rule; ids of no input shape
+                                    are one warning line (``log``)
+    on_start : callable(int)        called with the number of shapes to process, before any
+                                    work (a progress bar's total)
 
     Returns
     -------
-    dict   the run summary (also written to ``out_dir/summary.json``)
+    dict   the run summary (also written to ``out_dir/summary.json``); ``shapes_skipped``
+           counts the shapes skipped for their category, ``skipped`` lists them
 
     When no shape is accepted, the shard set of an earlier run in ``out_dir`` (its
     manifest and shards) is removed, so nothing reads it as this input's result; the
@@ -141,8 +212,9 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
     Raises
     ------
     InputError
-      No input shapes, ``workers`` below 1, or an ``out_dir`` holding files this
-      pipeline did not write (:func:`claim_output`).
+      No input shapes, several categories and no ``params.category`` (:func:`plan_shapes`),
+      ``workers`` below 1, an ``out_dir`` holding files this pipeline did not write
+      (:func:`claim_output`) or being written by another run (:func:`output_lock`).
     acapkit.shards.WriteError
       A result, a shard or the manifest could not be written (a full disk): the run
       stops; the cached results of finished shapes and the shard set already in
@@ -152,11 +224,47 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise InputError("--workers", f"must be at least 1, got {workers!r}")
     start = time.perf_counter()
-    folders = find_shapes(input_dir)
+    folders, skipped = plan_shapes(input_dir, params.category)
     synchair = synchair_index(input_dir)
     if synchair and params.category is None:  # its root is "chair", which would guess Chair
         params = dataclasses.replace(params, category="SynChair")
     claim_output(out_dir)
+    with output_lock(out_dir):
+        if on_start:
+            on_start(len(folders))
+        if log and skipped:
+            log(_skipped_line(skipped, params.category))
+        present = {_shape_id(f) for f in folders} | {shape_id for shape_id, _ in skipped}
+        unknown = sorted(set(splits or {}) - present)
+        if log and unknown:
+            more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+            log(f"warning: --split lists {len(unknown)} ids of no shape in {input_dir}: {', '.join(unknown[:5])}{more}")
+        summary = _run(folders, out_dir, params, synchair, splits or {}, workers, executor, scheduler, progress,
+                       log, shard_mb, resume, start)  # fmt: skip
+        summary["shapes_skipped"] = dict(sorted(Counter(name for _, name in skipped).items()))
+        summary["skipped"] = [{"shape_id": sid, "category": name} for sid, name in skipped]
+        summary["split_ids_unknown"] = len(unknown)
+        shards.write_output(
+            os.path.join(out_dir, "summary.json"), lambda fh: json.dump(summary, fh, indent=1, sort_keys=True)
+        )
+    return summary
+
+
+def _skipped_line(skipped, category, shown=5):
+    """One line for the shapes skipped for their category: counts, then the first ids."""
+    by_category = {}
+    for shape_id, name in skipped:
+        by_category.setdefault(name, []).append(shape_id)
+    parts = []
+    for name, ids in sorted(by_category.items()):
+        more = f" and {len(ids) - shown} more" if len(ids) > shown else ""
+        parts.append(f"{name} {len(ids)} ({', '.join(ids[:shown])}{more})")
+    return f"skipped {len(skipped)} shapes not of category {category}: {'; '.join(parts)}"
+
+
+def _run(folders, out_dir, params, synchair, splits, workers, executor, scheduler, progress, log, shard_mb, resume,
+         start):  # fmt: skip
+    """The work of :func:`preprocess` once the input is planned and ``out_dir`` held."""
     cache_root = os.path.join(out_dir, CACHE_DIR)
     if not resume:
         shutil.rmtree(cache_root, ignore_errors=True)
@@ -207,7 +315,7 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
         )
         for outcome in accepted:
             writer.add(_record(cache_root, outcome, synchair.get(outcome["shape_id"], {})))
-        given = {sid: entry.get("split") for sid, entry in synchair.items()}
+        given = {**{sid: entry.get("split") for sid, entry in synchair.items()}, **splits}
         manifest = writer.close(splits_for([o["shape_id"] for o in accepted], given))
     removed = []
     if not accepted:  # an earlier run's set must not stand for this input
@@ -220,9 +328,6 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
     summary = _summary(outcomes, rejections, time.perf_counter() - start, write_seconds)
     summary["shards"] = 0 if manifest is None else len(manifest.get("shards", []))
     summary["removed_previous_set"] = bool(removed)
-    shards.write_output(
-        os.path.join(out_dir, "summary.json"), lambda fh: json.dump(summary, fh, indent=1, sort_keys=True)
-    )
     return summary
 
 

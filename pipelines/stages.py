@@ -16,13 +16,13 @@ from acapkit import registration
 from acapkit.errors import InputError
 from acapkit.geometry import acap
 from acapkit.geometry.template import get_template
-from acapkit.parts.partnet import read_partnet
+from acapkit.parts.partnet import PartMeshError, read_partnet
 from acapkit.parts.relations import detect_relations
 from acapkit.parts.tree import MAX_CHILDREN, tree_to_structurenet, validate_tree
 from pipelines.cache import StageCache, content_key, folder_key
 
 #: Bumped whenever a stage changes what it computes: old cache entries then miss.
-PIPELINE_VERSION = "3"
+PIPELINE_VERSION = "4"  # 4: a part's unreferenced vertices are dropped when it is read
 
 STAGES = ("ingest", "validate", "register", "encode", "relations")
 ACAP_ENCODINGS = acap.ENCODINGS
@@ -99,6 +99,8 @@ def _compute(folder, shape_id, key, params, cache_root, shapes):
     clock = time.perf_counter()
     try:
         tree = read_partnet(folder, params.category)  # ingest + OBB of every node
+    except PartMeshError as exc:  # named by the part, so the line says which one
+        return _store(shapes, key, _rejected(shape_id, key, "unreadable", exc.leaf, exc.detail, timings))
     except InputError as exc:
         return _store(shapes, key, _rejected(shape_id, key, "unreadable", shape_id, exc.reason, timings))
     timings["ingest"] = time.perf_counter() - clock

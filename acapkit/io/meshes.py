@@ -1,19 +1,24 @@
 """Reading and writing triangle meshes as plain arrays.
 
-OBJ files, the format of PartNet and SynChair, are read by our own parser (about twice
-as fast as trimesh's, which preprocessing feels: a shape is a dozen or more files): every
-``v`` line in file order (extra columns such as colours ignored), every ``f`` line with
-its ``v/vt/vn`` references reduced to the vertex and negative (relative) indices
-resolved, polygons fanned into triangles; objects and groups are merged, everything else
-is skipped. Other formats (PLY, OFF, GLB, ...) go through trimesh without any
-processing, so their vertex order is kept too. STL has no shared vertices (every triangle
-carries its own three corners: the template is 32,400 vertices there), so an STL is
-welded on load: bit-identical corners become one vertex, numbered in order of first use
-(:func:`weld`); :func:`match_vertex_order` then puts a welded mesh back in a reference's
-vertex order when its triangles are the reference's, in the same order. Writing OBJ is
-our own (exact, fast, with optional per-vertex colours); :func:`save_mesh` writes OBJ,
-PLY, GLB, STL or OFF by extension. Every failure is a
-:class:`~acapkit.errors.MeshReadError` naming the file and the reason.
+OBJ files, the format of PartNet and SynChair, are read by our own parser: every ``v``
+line in file order (extra columns such as colours ignored), every ``f`` line with its
+``v/vt/vn`` or ``v//vn`` references reduced to the vertex and negative (relative) indices
+resolved, polygons fanned into triangles; objects and groups (``o``, ``g``) are merged,
+everything else (``mtllib``, ``usemtl``, ``s``, ``vt``, ``vn``, ``l``, comments) is
+skipped. It is our own because trimesh's is slower (preprocessing feels it: a PartNet
+shape is dozens of files), loads the ``mtllib`` materials (textures need pillow; every
+PartNet-Mobility part names one) and splits vertices by texture coordinate or material: a
+Mobility part of 8 vertices (45940 ``original-6.obj``) comes back with 16, so the file's
+vertex order is lost. :func:`remove_unreferenced` drops the vertices no face uses (a
+PartNet v0 part file can carry the whole shape's vertex list). Other formats (PLY, OFF,
+GLB, ...) go through trimesh without any processing, so their vertex order is kept too.
+STL has no shared vertices (every triangle carries its own three corners: the template is
+32,400 vertices there), so an STL is welded on load: bit-identical corners become one
+vertex, numbered in order of first use (:func:`weld`); :func:`match_vertex_order` then
+puts a welded mesh back in a reference's vertex order when its triangles are the
+reference's, in the same order. Writing OBJ is our own (exact, fast, with optional
+per-vertex colours); :func:`save_mesh` writes OBJ, PLY, GLB, STL or OFF by extension. Every
+failure is a :class:`~acapkit.errors.MeshReadError` naming the file and the reason.
 """
 
 import io
@@ -30,12 +35,15 @@ _V_HEADS = (b"v ", b"v\t")
 _F_HEADS = (b"f ", b"f\t")
 
 
-def load_mesh(path):
+def load_mesh(path, referenced_only=False):
     """Load one triangle mesh, keeping its vertex order.
 
     Parameters
     ----------
     path : str or os.PathLike
+    referenced_only : bool
+      Drop the vertices no face uses (:func:`remove_unreferenced`) before anything is
+      checked, so NaNs in another part's vertices of a shared vertex list do not matter.
 
     Returns
     -------
@@ -57,7 +65,10 @@ def load_mesh(path):
     if path.lower().endswith(".stl") and len(faces):
         vertices, faces = weld(vertices, faces)
     if len(faces) == 0 or faces.ndim != 2:
-        raise MeshReadError(path, "no triangles in file")
+        unused = f" (its {len(vertices)} vertices are all unreferenced)" if len(vertices) else ""
+        raise MeshReadError(path, f"no triangles in file{unused}")
+    if referenced_only:
+        vertices, faces = remove_unreferenced(vertices, faces)
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices).all(axis=1)).sum())
         raise MeshReadError(path, f"{bad} vertices have NaN or infinite coordinates")
@@ -154,8 +165,35 @@ def _load_trimesh(path):
     return vertices, faces
 
 
-def load_union(paths):
+def remove_unreferenced(vertices, faces):
+    """Drop the vertices no face uses, keeping the others in their order.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float
+    faces : (m, 3) int      0-based, within range
+
+    Returns
+    -------
+    vertices : (k, 3) float   k <= n: the used ones, in file order (all used: unchanged)
+    faces : (m, 3) int        the same triangles over them
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    if used.all():
+        return vertices, faces
+    new_index = np.cumsum(used) - 1
+    return vertices[used], new_index[faces]
+
+
+def load_union(paths, referenced_only=False):
     """Load several mesh files as one mesh (a PartNet leaf is the union of its OBJs).
+
+    Parameters
+    ----------
+    paths : iterable of str
+    referenced_only : bool    see :func:`load_mesh`
 
     Returns
     -------
@@ -167,7 +205,7 @@ def load_union(paths):
         raise InputError("meshes", "no mesh files given")
     vs, fs, offset = [], [], 0
     for path in paths:
-        v, f = load_mesh(path)
+        v, f = load_mesh(path, referenced_only)
         vs.append(v)
         fs.append(f + offset)
         offset += len(v)
