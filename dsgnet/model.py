@@ -89,7 +89,7 @@ class Config:
     part_vae: bool = True  # the part VAE's own reconstruction and KL terms (Eq. 1); False: the code only
     latent_norm: bool = True  # batch-normalised code means (dsgnet.nn.LatentNorm)
     # Scale of the gradient the geometry terms send into the structure features through the
-    # part VAE's condition (0: none); see docs/dsgnet.md, "Why every tree came out the same".
+    # part VAE's condition (0: none); see docs/dsgnet.md, "Codes that tell shapes apart".
     structure_grad_geometry: float = 0.0
     # Dec_RvG's slots are told the structure decoder's existence and label of each slot (the
     # paper, section 3.3), so a geometry code read along another structure gives each slot
@@ -434,7 +434,7 @@ class DSGNet(nn.Module):
 
         Training keeps running averages, which trail the weights: on an overfit run the
         codes they normalise decoded 8 of 12 trees exactly, the exact moments 10 of 12
-        (docs/dsgnet.md, "Why every tree came out the same").
+        (docs/dsgnet.md, "Codes that tell shapes apart").
         """
         samplers = (self.struct_sampler, self.geom_sampler)
         if all(s.norm is None for s in samplers):

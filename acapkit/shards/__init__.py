@@ -7,7 +7,7 @@ never overwrites a file the old manifest lists). Per
 shape a shard holds its id, its StructureNet tree JSON, its node boxes and, per leaf
 part, the ACAP feature ``(5402, 9)``, the part centre, the registered template vertices
 and the registration report. Arrays of all shapes of a shard are concatenated with
-offset tables, so one shape is a few slices: O(1) random access. See ``docs/shards.md``.
+offset tables, so one shape is a few slices: O(1) random access. See ``docs/formats.md``.
 
 - :class:`ShapeRecord`: one shape, as written and as read.
 - :class:`ShardWriter`: buffers records (spilling to disk beyond a memory budget) and
@@ -44,7 +44,7 @@ MANIFEST = "manifest.json"
 SPLITS = ("train", "val", "test")
 FEATURE_DTYPES = ("float32", "float16")
 #: Chunk filters: "none" (default: fastest reads) or "gzip" (byte shuffle + deflate level 1,
-#: 7-30% smaller, several times slower to read; docs/shards.md). LZF is not offered: its
+#: 7-30% smaller, several times slower to read; docs/benchmarks.md). LZF is not offered: its
 #: compressor leaves its hash table uninitialised, so equal input can give unequal bytes.
 COMPRESSIONS = ("none", "gzip")
 CHANNELS = ("K01", "K02", "K12", "S00", "S01", "S02", "S11", "S12", "S22")

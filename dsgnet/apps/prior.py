@@ -5,7 +5,7 @@ A VAE trained for hours rather than the paper's days has codes that fill only pa
 ``N(0, I)``: the latent normalisation gives every coordinate zero mean and unit variance
 over the training shapes, but their codes lie near a few directions of the 128 (90% of
 the variance in 5 on a 1486-step SynChair run), so most standard-normal draws are unlike
-any code the decoder has seen (docs/applications.md measures what that does to
+any code the decoder has seen (docs/benchmarks.md measures what that does to
 generation: coverage and quality about 1.5-2x worse). The **fitted** prior is the
 Gaussian with the mean and covariance of the aggregate posterior, the mixture of the
 training shapes' posteriors ``N(mu_i, diag(sigma_i^2))``: mean ``mean(mu_i)``, covariance

@@ -54,7 +54,7 @@ prior_option = click.option(
     "time after each checkpoint it encodes up to 1000 of them, 7 s for 324 on 2 cores, and keeps the fit "
     "in RUN/prior.npz), whose draws stay near the few directions the codes "
     "span; standard: z ~ N(0, I), the paper's, which after hours rather than days of training gives "
-    "fewer, more averaged structures (docs/applications.md).",
+    "fewer, more averaged structures (docs/train-and-apply.md).",
 )
 
 
