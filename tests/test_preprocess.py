@@ -192,14 +192,14 @@ def _files(folder):
 
 def _disk_full_for(monkeypatch, wanted):
     """Make every atomic write whose target ``wanted(path)`` accepts fail as a full disk does."""
-    real = shards.write_atomic
+    real = shards.writer.write_atomic
 
     def write_atomic(path, write, mode="w"):
         if not wanted(os.fspath(path)):
             return real(path, write, mode)
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), f"{path}.tmp.{os.getpid()}")
 
-    monkeypatch.setattr(shards, "write_atomic", write_atomic)
+    monkeypatch.setattr(shards.writer, "write_atomic", write_atomic)
 
 
 @pytest.fixture

@@ -62,7 +62,7 @@ def test_a_truncated_shard_is_named(clean, tmp_path):
 def test_a_shard_is_hashed_once_per_set_and_workers_inherit_it(clean, monkeypatch):
     calls = []
     real = shards.sha256_file
-    monkeypatch.setattr(shards, "sha256_file", lambda path: calls.append(path) or real(path))
+    monkeypatch.setattr(shards.verify, "sha256_file", lambda path: calls.append(path) or real(path))
     ds = shards.open_shards(clean)
     for sid in ds.ids:
         ds.get(sid)

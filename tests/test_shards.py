@@ -323,7 +323,7 @@ def test_a_failed_write_keeps_the_previous_set(tmp_path, monkeypatch):
         return real(path, records, header, totals)
 
     real = shards.write_shard
-    monkeypatch.setattr(shards, "write_shard", full_disk)
+    monkeypatch.setattr(shards.writer, "write_shard", full_disk)
     w = shards.ShardWriter(out, category="Chair", semantics="Chair", template_sha256=T.sha256, stage_params={},
                            shapes_per_shard=1)  # fmt: skip
     w.add(chair_record("s00", 0))

@@ -22,13 +22,14 @@ import os
 
 import numpy as np
 
-from acapkit import shards
 from acapkit.errors import InputError
 from acapkit.geometry import acap
 from acapkit.geometry.template import N_VERTICES, get_template
 from acapkit.io.atomic import read_json
 from acapkit.parts.semantics import load_semantics
 from acapkit.parts.tree import tree_from_structurenet, tree_to_structurenet, validate_tree
+from acapkit.shards.format import ShapeRecord
+from acapkit.shards.writer import ShardWriter
 
 SPLIT_RULES = ("hash", "train")
 ARRAYS = {"LOGR": 3, "S": 6, "partsV": 3}
@@ -103,7 +104,7 @@ def read_shape(input_dir, shape_id, semantics="Chair"):
     decoded = acap.decode(features, center=centers)
     diagonal = np.maximum(np.linalg.norm(np.ptp(vertices, axis=1), axis=1), 1e-12)
     errors = np.linalg.norm(decoded - vertices, axis=2).max(axis=1) / diagonal
-    return shards.ShapeRecord(
+    return ShapeRecord(
         shape_id=shape_id,
         tree=tree_to_structurenet(tree),
         boxes=np.array([node.box for node in nodes]),
@@ -166,9 +167,9 @@ def import_dsgnet(input_dir, out_dir, category="Chair", split="hash", shapes_per
     semantics = load_semantics(category)
     ids = find_shapes(input_dir)
     params = {"importer": "dsgnet", "category": category, "split": split}
-    writer = shards.ShardWriter(out_dir, category=category, semantics=category,
-                                template_sha256=get_template().sha256, stage_params={"import": params},
-                                shapes_per_shard=shapes_per_shard, feature_dtype=feature_dtype)  # fmt: skip
+    writer = ShardWriter(out_dir, category=category, semantics=category,
+                         template_sha256=get_template().sha256, stage_params={"import": params},
+                         shapes_per_shard=shapes_per_shard, feature_dtype=feature_dtype)  # fmt: skip
     skipped, splits = [], {}
     with writer:
         for sid in ids:

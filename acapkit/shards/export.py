@@ -18,7 +18,7 @@ from acapkit.geometry.template import get_template
 from acapkit.io import meshes as meshio
 from acapkit.io.atomic import write_atomic
 from acapkit.render import label_color, render
-from acapkit.shards import open_shards
+from acapkit.shards.reader import open_shards
 
 FORMATS = ("obj", "ply", "glb")
 
