@@ -9,6 +9,7 @@ from PIL import Image
 
 from acapkit.cli import main
 from acapkit.datasets import synchair as sc
+from acapkit.datasets.synchair.geometry import _tessellation
 from acapkit.geometry import acap
 from acapkit.geometry import deformations as deform
 from acapkit.geometry.proximity import points_to_mesh_distance
@@ -200,7 +201,7 @@ def test_remesh_gives_the_same_surfaces_on_another_tessellation():
     geo = sc.ChairGeometry(sc.geometry_parameters(11))
     template, other = sc.template_tessellation(), sc.remesh_tessellation()
     assert len(other.unit) == 3458 and len(other.faces) == 6912
-    fine = sc._tessellation("fine", *box_mesh(90, 0.5))
+    fine = _tessellation("fine", *box_mesh(90, 0.5))
     for role in ("seat", "leg_rr", "back_post_r", "back_hbars_top_1", "back_panel_full", "armrest_l"):
         reference = geo.vertices(role, fine)
         extent = np.ptp(reference, axis=0).max()
