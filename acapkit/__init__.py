@@ -45,8 +45,11 @@ from acapkit.geometry.template import Template
 from acapkit.io import meshes as meshio  # noqa: E402
 from acapkit.parts import tree as parttree  # noqa: E402
 from acapkit.parts.tree import PartNode, PartTree
-from acapkit.registration import Options, Registration
+from acapkit.registration import Registration, RegistrationOptions
 from acapkit.version import __version__
+
+#: The 0.1 name of :class:`RegistrationOptions`, kept for one version (not in ``__all__``).
+Options = RegistrationOptions
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
@@ -56,10 +59,10 @@ __all__ = [
     "InputError",
     "MeshReadError",
     "MissingExtra",
-    "Options",
     "PartNode",
     "PartTree",
     "Registration",
+    "RegistrationOptions",
     "Template",
     "__version__",
     "chamfer",

@@ -145,7 +145,7 @@ def register(
     faces: ArrayLike,
     seed: int = 0,
     repair: bool = False,
-    options: registration.Options | None = None,
+    options: registration.RegistrationOptions | None = None,
 ) -> registration.Registration:
     """Deform the template onto a part mesh (any triangle soup).
 
@@ -156,7 +156,7 @@ def register(
     seed : int       surface-sampling seed (results are deterministic)
     repair : bool    clean and isotropically remesh first (:func:`acapkit.geometry.repair.repair`,
                      the ``[remesh]`` extra)
-    options : Options, optional   every other setting; its ``seed`` is replaced by ``seed``
+    options : RegistrationOptions, optional   every other setting; its ``seed`` is replaced by ``seed``
 
     Returns
     -------
@@ -170,7 +170,7 @@ def register(
         from acapkit.geometry.repair import repair as repair_mesh
 
         v, f = repair_mesh(v, f)
-    opts = replace(options or registration.Options(), seed=seed)
+    opts = replace(options or registration.RegistrationOptions(), seed=seed)
     return registration.register(v, f, opts)
 
 

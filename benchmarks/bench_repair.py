@@ -45,7 +45,7 @@ def run(vertices, faces, target, fix, seed=0, edge=1.0):
     start = time.perf_counter()
     v, f = repair(vertices, faces, target_edge_percent=edge) if fix else (vertices, faces)
     repaired = time.perf_counter() - start
-    result = registration.register(v, f, registration.Options(seed=seed))
+    result = registration.register(v, f, registration.RegistrationOptions(seed=seed))
     seconds = time.perf_counter() - start
     report = registration.quality_report(result.vertices, *target)
     return seconds, repaired, len(v), report

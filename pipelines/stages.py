@@ -36,7 +36,7 @@ class Params:
     ----------
     category : str or None      label set to use (None: guessed from each root's name)
     max_children : int          parents with more children are filtered out
-    registration : dict         :class:`acapkit.registration.Options` fields to override
+    registration : dict         :class:`acapkit.registration.RegistrationOptions` fields to override
     relation_samples : int      surface samples per part for relation detection
     repair : bool               clean and remesh each leaf before registering it
                                 (:func:`acapkit.geometry.repair.repair`, the ``[remesh]`` extra)
@@ -185,7 +185,7 @@ def register_leaf(mesh, params, cache, source="part"):
         }
         report["folded"] = report["inverted_triangles"] > 0
         return np.asarray(vertices, dtype=np.float64), report
-    options = registration.Options(**params.registration)
+    options = registration.RegistrationOptions(**params.registration)
     key = content_key(
         np.ascontiguousarray(vertices, dtype=np.float64).tobytes(),
         np.ascontiguousarray(faces, dtype=np.int64).tobytes(),

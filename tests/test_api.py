@@ -163,7 +163,8 @@ def test_obb_register_tree_and_metrics_at_the_top():
     part = t.vertices * [0.2, 1.0, 0.3] + [0.5, 0.0, 0.0]
     box = acapkit.fit_obb(part)
     assert np.allclose(np.sort(box.size), [0.1, 0.15, 0.5], atol=1e-6)
-    reg = acapkit.register(part, t.faces, options=acapkit.Options(levels=((15, 6, 2.0, 0.1), (30, 2, 0.3, 0.1))))
+    options = acapkit.RegistrationOptions(levels=((15, 6, 2.0, 0.1), (30, 2, 0.3, 0.1)))
+    reg = acapkit.register(part, t.faces, options=options)
     assert reg.vertices.shape == (5402, 3) and reg.report["chamfer_mean"] < 1e-2
     tree = acapkit.read_tree(fixture_path("structurenet_chair.json"))
     assert tree.root.children

@@ -17,7 +17,8 @@ import numpy as np
 import acapkit
 from acapkit.datasets import procedural
 t = acapkit.template()
-reg = acapkit.register(*procedural.cylinder(), options=acapkit.Options(levels=((15, 4, 2.0, 0.1), (30, 2, 0.3, 0.1))))
+options = acapkit.RegistrationOptions(levels=((15, 4, 2.0, 0.1), (30, 2, 0.3, 0.1)))
+reg = acapkit.register(*procedural.cylinder(), options=options)
 features = acapkit.encode(reg.vertices)
 assert features.shape == (5402, 9) and acapkit.decode(features).shape == (5402, 3)
 try:

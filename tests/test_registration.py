@@ -12,9 +12,10 @@ from acapkit.geometry import boxes as obb
 from acapkit.geometry.sampling import sample_surface
 from acapkit.geometry.template import get_template
 from acapkit.io import meshes as meshio
+from acapkit.registration.start import _bent_placement
 
 T = get_template()
-FAST = registration.Options(report_samples=4000)
+FAST = registration.RegistrationOptions(report_samples=4000)
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +136,7 @@ def test_bent_placement_follows_the_centre_curve():
     box = obb.fit_obb(v)
     scale = float(np.linalg.norm(np.ptp(v, axis=0)))
     samples = sample_surface((v - box.center) / scale, f, 30000, 0)
-    place = registration._bent_placement(samples, box.rotation, box.size / scale)
+    place = _bent_placement(samples, box.rotation, box.size / scale)
     x = place(T.vertices) * scale + box.center
     assert registration.count_inverted(x) == 0
     # the placed box's centre line (its long-axis edge midpoints) runs round the arc
@@ -149,20 +150,20 @@ def test_bent_placement_follows_the_centre_curve():
     box = obb.fit_obb(v)
     scale = float(np.linalg.norm(np.ptp(v, axis=0)))
     samples = sample_surface((v - box.center) / scale, f, 30000, 0)
-    place = registration._bent_placement(samples, box.rotation, box.size / scale)
+    place = _bent_placement(samples, box.rotation, box.size / scale)
     boxed = box.place_template(T.vertices)
     assert np.abs(place(T.vertices) * scale + box.center - boxed).max() < 0.05 * np.ptp(v, axis=0).max()
 
 
 def test_box_start_only_when_asked():
     v, f = procedural.torus_segment()
-    r = registration.register(v, f, registration.Options(report_samples=2000, bent_start=0.0)).report
+    r = registration.register(v, f, registration.RegistrationOptions(report_samples=2000, bent_start=0.0)).report
     assert r["start"] == "box" and r["chamfer_mean"] < 2e-3
 
 
 def test_rigid_local_model_still_available():
     v, f = procedural.capsule()
-    r = registration.register(v, f, registration.Options(report_samples=2000, local_model="rigid")).report
+    r = registration.register(v, f, registration.RegistrationOptions(report_samples=2000, local_model="rigid")).report
     assert r["chamfer_mean"] < 2e-3
     with pytest.raises(ValueError, match="local_model"):
-        registration.register(v, f, registration.Options(local_model="elastic"))
+        registration.register(v, f, registration.RegistrationOptions(local_model="elastic"))

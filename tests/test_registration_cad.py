@@ -13,9 +13,21 @@ from acapkit.geometry import acap, rotations
 from acapkit.geometry import boxes as obb
 from acapkit.geometry.template import get_template
 from acapkit.io import meshes as meshio
+from acapkit.registration import quality
+from acapkit.registration.folds import _faces_near, _fold_free_step, _folded_faces
+from acapkit.registration.levels import _level
+from acapkit.registration.mesh import _face_normals
+from acapkit.registration.quality import _inside_material
+from acapkit.registration.start import (
+    _has_reflex_edge,
+    _profile_placement,
+    _radial_placement,
+    _relaxed,
+    _sharp_edge_points,
+)
 
 T = get_template()
-FAST = registration.Options(report_samples=4000)
+FAST = registration.RegistrationOptions(report_samples=4000)
 
 
 @pytest.mark.parametrize("name", ["CAD seat slab", "CAD tapered leg", "CAD bent leg", "CAD slab soup", "CAD leg soup"])
@@ -51,7 +63,7 @@ def test_sharp_l_parts_register_without_folds_into_their_corners(name):
 def test_the_l_corner_registers_into_its_corners_at_other_sampling_seeds(seed):
     # the bent start's restart: Chamfer 6.4e-4, 2.7e-4, 3.6e-4 at seeds 1-3 (now 2.5e-4 to 2.7e-4)
     v, f = procedural.CAD_PARTS["CAD L-corner"]()
-    r = registration.register(v, f, registration.Options(seed=seed, report_samples=4000)).report
+    r = registration.register(v, f, registration.RegistrationOptions(seed=seed, report_samples=4000)).report
     assert r["start"] == "profile" and r["inverted_triangles"] == 0 and not r["folded"], r
     assert r["chamfer_mean"] < 3e-4 and r["hausdorff"] < 2.5e-2, r
     assert r["acap_roundtrip_max"] < 1.02 * acap.ROUND_TRIP_TOLERANCE, r
@@ -64,7 +76,7 @@ def test_reflex_edges_are_the_l_parts_inner_corners_only():
         v, f, _ = registration.clean_mesh(*build())
         box = obb.fit_obb(v)
         normals = registration.outward_normals(v - box.center, f, (box.rotation, box.size))
-        found[name] = registration._has_reflex_edge(v, f, normals)
+        found[name] = _has_reflex_edge(v, f, normals)
     assert {name for name, reflex in found.items() if reflex} == {"CAD L-corner", "L-bracket"}
     # the leg soup, one face in three wound the other way, has edges that read as folded
     # back where the outward vote got a face wrong; they are left out as inconsistent
@@ -72,7 +84,7 @@ def test_reflex_edges_are_the_l_parts_inner_corners_only():
     v, f, _ = registration.clean_mesh(v, f)
     box = obb.fit_obb(v)
     normals = registration.outward_normals(v - box.center, f, (box.rotation, box.size))
-    assert not registration._has_reflex_edge(v, f, normals, angle=95.0)  # the inner corner is 90 degrees
+    assert not _has_reflex_edge(v, f, normals, angle=95.0)  # the inner corner is 90 degrees
 
 
 def test_eroded_profile_puts_the_l_arm_top_between_its_slabs():
@@ -84,11 +96,11 @@ def test_eroded_profile_puts_the_l_arm_top_between_its_slabs():
     v, f = procedural.l_bracket()
     centre = np.array([0.125, 0.15, 0.025])
     samples = sample_surface(v - centre, f, 20000, 0)
-    level = registration._level(30)
+    level = _level(30)
     size = np.array([0.25, 0.3, 0.05])
     widths = {}
     for erode in (0, 1):
-        place = registration._profile_placement(samples, np.eye(3), size, 1, erode=erode)
+        place = _profile_placement(samples, np.eye(3), size, 1, erode=erode)
         x = place(level.vertices) + centre
         above = (x[:, 1] > 0.0407) & (x[:, 1] < 0.05)  # above the slab centre over the arm
         widths[erode] = x[above, 0].max()
@@ -104,45 +116,45 @@ def test_sharp_edge_points_lie_on_a_box_edges_only():
     for _ in range(2):  # the subdivided faces' inner edges are flat: not sharp
         box = box.subdivide()
     v, f = np.asarray(box.vertices), np.asarray(box.faces)
-    p = registration._sharp_edge_points(v, f, np.asarray(box.face_normals), 45.0, 0.0125)
+    p = _sharp_edge_points(v, f, np.asarray(box.face_normals), 45.0, 0.0125)
     on_faces = (np.abs(np.abs(p) - [0.2, 0.1, 0.05]) < 1e-12).sum(axis=1)
     assert np.all(on_faces == 2)  # on two of the box's faces at once: on its 12 edges
     assert len(p) == 4 * (32 + 16 + 8)  # every 0.0125 along 4 x (0.4 + 0.2 + 0.1)
     assert len(np.unique(np.round(p, 9), axis=0)) == len(p)
-    assert len(registration._sharp_edge_points(v, f, np.asarray(box.face_normals), 100.0, 0.0125)) == 0
+    assert len(_sharp_edge_points(v, f, np.asarray(box.face_normals), 100.0, 0.0125)) == 0
 
 
 def test_fused_fold_test_matches_the_general_one(rng):
     from acapkit.geometry import acap
 
     for segments in (15, 30):
-        level = registration._level(segments)
+        level = _level(segments)
         x = level.vertices * [1.0, 0.1, 0.5]
         for noise in (0.0, 1e-3, 1e-2):
             y = x + rng.normal(scale=noise, size=x.shape)
             T = level.acap.deformation_gradients(y)
             cof = acap.cofactors(T[level.faces].mean(axis=1))
-            normals = registration._face_normals(y, level.faces)
+            normals = _face_normals(y, level.faces)
             inverted = np.einsum("fij,fj,fi->f", cof, level.face_normals, normals) <= 0
             expected = inverted | (np.linalg.det(T)[level.faces] <= 0).any(axis=1)
-            assert np.array_equal(registration._folded_faces(level, y), expected), (segments, noise)
+            assert np.array_equal(_folded_faces(level, y), expected), (segments, noise)
 
 
 def test_fold_test_of_the_faces_near_moved_vertices_matches_the_whole_test(rng):
     changed = 0
     for segments in (15, 30):
-        level = registration._level(segments)
+        level = _level(segments)
         x = level.vertices * [1.0, 0.1, 0.5]
         for noise in (1e-3, 1e-2, 3e-2):
             y = x + rng.normal(scale=noise, size=x.shape)
             moved = np.linalg.norm(level.vertices - level.vertices[rng.integers(len(x))], axis=1) < 0.05
             z = y.copy()
             z[moved] += rng.normal(scale=3 * noise, size=(moved.sum(), 3))
-            whole, before = registration._folded_faces(level, z), registration._folded_faces(level, y)
+            whole, before = _folded_faces(level, z), _folded_faces(level, y)
             changed += not np.array_equal(whole, before)
-            near = registration._faces_near(level, moved)
+            near = _faces_near(level, moved)
             assert len(near) < 0.2 * len(level.faces)
-            assert np.array_equal(registration._folded_faces(level, z, near, before), whole), (segments, noise)
+            assert np.array_equal(_folded_faces(level, z, near, before), whole), (segments, noise)
     assert changed >= 4  # the moves fold and unfold faces
 
 
@@ -160,25 +172,25 @@ def test_cad_builders_make_closed_low_poly_meshes():
 
 
 def test_fold_free_step_never_folds_more_than_it_starts_with(rng):
-    level = registration._level(15)
+    level = _level(15)
     x = level.vertices * [1.0, 0.3, 0.6]
     proposal = 1.1 * x  # a step that folds nothing, except on a patch shaken hard
     patch = np.linalg.norm(level.vertices - level.vertices[0], axis=1) < 0.1
     proposal[patch] += rng.normal(scale=0.05, size=(patch.sum(), 3))
-    assert registration._folded_faces(level, proposal).sum() > 10
-    y = registration._fold_free_step(level, x, proposal)
-    assert not registration._folded_faces(level, y).any()
+    assert _folded_faces(level, proposal).sum() > 10
+    y = _fold_free_step(level, x, proposal)
+    assert not _folded_faces(level, y).any()
     far = np.linalg.norm(level.vertices - level.vertices[0], axis=1) > 0.3
     assert np.array_equal(y[far], proposal[far])  # where nothing folds, the step is taken
 
 
 def test_fold_free_step_shortens_a_step_that_folds_everywhere():
-    level = registration._level(15)
+    level = _level(15)
     x = level.vertices * [1.0, 0.3, 0.6]
     proposal = -0.6 * x  # a point reflection: a quarter of the faces fold, spread so that
-    assert registration._folded_faces(level, proposal).mean() > 0.2  # holding them holds all
-    y = registration._fold_free_step(level, x, proposal)
-    assert not registration._folded_faces(level, y).any()
+    assert _folded_faces(level, proposal).mean() > 0.2  # holding them holds all
+    y = _fold_free_step(level, x, proposal)
+    assert not _folded_faces(level, y).any()
     assert np.allclose(y, 0.2 * x)  # the step halved: x + (proposal - x) / 2
 
 
@@ -220,23 +232,23 @@ def _disc(sections=64, radius=0.2):
 def test_radial_placement_is_fold_free_on_a_disc_spans_holes_and_needs_a_star_shaped_outline():
     v, f = _disc()
     size, B = np.array([0.4, 0.4, 1.6e-3]), np.diag([0.8, 0.8, 3.2e-3])  # the disc's box, and the template in it
-    place = registration._radial_placement(v, f, np.eye(3), size, B)
-    level = registration._level(30)
+    place = _radial_placement(v, f, np.eye(3), size, B)
+    level = _level(30)
     x = place(level.vertices)
-    assert not registration._folded_faces(level, x).any()
+    assert not _folded_faces(level, x).any()
     rim = (np.abs(level.vertices[:, :2]) >= 0.25 - 1e-9).any(axis=1)  # the box's sides
     r = np.linalg.norm(x[:, :2], axis=1)
     assert np.all(r[rim] > 0.2 * np.cos(np.pi / 64) - 1e-12) and np.all(r[rim] < 0.2 * 1.006)  # on the 64-gon
     assert np.abs(x[:, 2] - level.vertices[:, 2] * 3.2e-3).max() < 1e-15  # nothing moves across the plane
     # a ring: its outline is two loops; the box goes onto the outer one and spans the hole
     v, f = procedural.flat_ring(64, 0.1, 0.2)
-    x = registration._radial_placement(v, f, np.eye(3), size, B)(level.vertices)
-    assert not registration._folded_faces(level, x).any()
+    x = _radial_placement(v, f, np.eye(3), size, B)(level.vertices)
+    assert not _folded_faces(level, x).any()
     assert np.all(np.linalg.norm(x[rim, :2], axis=1) > 0.2 * np.cos(np.pi / 64) - 1e-12)
     # two discs side by side: rays from the centre meet the outlines twice, or not at all
     d, df = _disc(16, 0.1)
     two = np.vstack([d - [0.1, 0.0, 0.0], d + [0.1, 0.0, 0.0]]), np.vstack([df, df + len(d)])
-    assert registration._radial_placement(*two, np.eye(3), size, B) is None
+    assert _radial_placement(*two, np.eye(3), size, B) is None
 
 
 def test_round_trip_is_exact_for_a_similarity_and_large_for_a_fold():
@@ -269,11 +281,11 @@ def test_t_soup_registers_without_folds_from_its_profile():
 
 def test_quality_report_measures_a_soup_against_the_union_boundary():
     v, f = procedural.t_soup()
-    inside = registration._inside_material  # the report leaves out what this finds
+    inside = _inside_material  # the report leaves out what this finds
     from acapkit.geometry.sampling import sample_surface
 
     b, faces = sample_surface(v, f, 4000, 1, return_faces=True)
-    normals = registration._face_normals(v, f)  # trimesh's boxes face outward
+    normals = _face_normals(v, f)  # trimesh's boxes face outward
     flags = inside(b, normals[faces], v, f, normals, 1e-4)
     touching = np.isclose(b[:, 1], -0.02) & (np.abs(b[:, 0]) < 0.02)  # stem top, bar bottom there
     assert (flags == touching).mean() > 0.995 and flags.sum() > 0
@@ -287,12 +299,12 @@ def test_quality_report_measures_a_soup_against_the_union_boundary():
     x = registration.register(v, f, FAST).vertices
     plain = registration.quality_report(x, v, f, samples=4000)
     assert plain["inside_samples"] > 0
-    monkey = registration._pieces
+    monkey = quality._pieces
     try:
-        registration._pieces = lambda faces, count: 1  # as if one piece: inner faces count
+        quality._pieces = lambda faces, count: 1  # as if one piece: inner faces count
         soup = registration.quality_report(x, v, f, samples=4000)
     finally:
-        registration._pieces = monkey
+        quality._pieces = monkey
     assert soup["inside_samples"] == 0 and soup["chamfer_mean"] > 1.5 * plain["chamfer_mean"]
 
 
@@ -301,12 +313,12 @@ def test_profile_placement_follows_the_cross_sections_without_folds():
     from acapkit.geometry.sampling import sample_surface
 
     samples = sample_surface(v - [0.0, -0.125, 0.0], f, 20000, 0)  # centred on its box
-    place = registration._profile_placement(samples, np.eye(3), np.array([0.3, 0.29, 0.05]), 1)
-    level = registration._level(30)
+    place = _profile_placement(samples, np.eye(3), np.array([0.3, 0.29, 0.05]), 1)
+    level = _level(30)
     raw = place(level.vertices)
-    assert registration._folded_faces(level, raw).any()  # the box's edges at the reflex corners
-    x = registration._relaxed(place)(level.vertices)
-    assert not registration._folded_faces(level, x).any()
+    assert _folded_faces(level, raw).any()  # the box's edges at the reflex corners
+    x = _relaxed(place)(level.vertices)
+    assert not _folded_faces(level, x).any()
     assert np.abs(x - raw).max() < 0.01  # a few vertices smoothed, by less than a row
     # rows by arc length: ordered along the axis, and some of them under the bar
     edge = np.isclose(level.vertices[:, 0], 0.25) & np.isclose(level.vertices[:, 2], 0.25)  # a box edge
@@ -329,8 +341,8 @@ def test_flat_ring_registers_without_folds_over_its_outer_outline():
 
 def test_cli_register_warns_about_a_fold_and_reports_the_round_trip(tmp_path, monkeypatch):
     # a flat ring without the fold-free starts registers from its box and folds
-    plain = registration.Options
-    monkeypatch.setattr(registration, "Options", lambda **kw: plain(**kw, fold_free_restart=None))
+    plain = registration.RegistrationOptions
+    monkeypatch.setattr(registration, "RegistrationOptions", lambda **kw: plain(**kw, fold_free_restart=None))
     v, f = procedural.flat_ring()
     part, out, report = tmp_path / "ring.obj", tmp_path / "reg.obj", tmp_path / "r.json"
     meshio.save_obj(part, v, f)

@@ -44,7 +44,7 @@ def register(meshes, output, report_path, seed, repair, quiet):
             from acapkit.geometry.repair import repair as repair_mesh
 
             vertices, faces = repair_mesh(vertices, faces, source=source)
-        result = registration.register(vertices, faces, registration.Options(seed=seed), source=source)
+        result = registration.register(vertices, faces, registration.RegistrationOptions(seed=seed), source=source)
     except AcapkitError as exc:
         raise click.ClickException(str(exc)) from None
     template_faces = get_template().faces
