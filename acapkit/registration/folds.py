@@ -7,7 +7,8 @@ template level (:class:`acapkit.registration.levels._Level`) and its deformed ve
 
 import numpy as np
 
-from acapkit.geometry import acap, topology
+from acapkit.geometry import topology
+from acapkit.geometry.acap.channels import _cofactors, _det
 
 #: Fractions of a fold-free step tried where holding vertices does not stop it folding.
 STUCK_STEPS = (0.5, 0.25, 0.125)
@@ -162,8 +163,8 @@ def _fold_test(level, x, pieces):
     for i in range(3):
         for j in range(3):
             T[3 * i + j] = C[3 * i] * M[j] + C[3 * i + 1] * M[3 + j] + C[3 * i + 2] * M[6 + j]
-    reflected = _scatter(acap._det(T) <= 0, pieces.corners, n)
-    cof = acap._cofactors((pieces.corner_sum @ _scatter(T.T, pieces.corners, n)).T)  # cofactors of the corner sums
+    reflected = _scatter(_det(T) <= 0, pieces.corners, n)
+    cof = _cofactors((pieces.corner_sum @ _scatter(T.T, pieces.corners, n)).T)  # cofactors of the corner sums
     r = level.face_normals if pieces.faces is None else level.face_normals[pieces.faces]
     predicted = [cof[3 * i] * r[:, 0] + cof[3 * i + 1] * r[:, 1] + cof[3 * i + 2] * r[:, 2] for i in range(3)]
     folded = predicted[0] * fn[:, 0] + predicted[1] * fn[:, 1] + predicted[2] * fn[:, 2] <= 0
