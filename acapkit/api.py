@@ -1,20 +1,20 @@
 """The public verbs of :mod:`acapkit`: arrays in, arrays out, the functions the CLI calls.
 
 Each is re-exported at the package top (``acapkit.encode``); docs/api.md has a worked
-example per entry point.
+example per entry point. :func:`encode` and :func:`decode` are
+:mod:`acapkit.geometry.acap`'s own (one implementation, one signature).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from acapkit import registration
-from acapkit.errors import InputError
-from acapkit.geometry import acap as _acap
 from acapkit.geometry import boxes as obb
+from acapkit.geometry.acap import decode, encode  # noqa: F401 (the verbs themselves, re-exported)
 from acapkit.io import meshes as meshio
 from acapkit.typed import ArrayLike, FloatArray, Mesh, PathLike
 
@@ -22,9 +22,6 @@ if TYPE_CHECKING:
     from acapkit.geometry.template import Template
     from acapkit.parts.tree import PartTree
     from acapkit.shards import ShardSet
-
-#: what ``reference`` may be: None (the template box), a Template, an ACAPReference or (vertices, faces)
-Reference = Any
 
 
 def template() -> Template:
@@ -75,69 +72,6 @@ def fit_obb(points: ArrayLike, min_relative_size: float = obb.MIN_RELATIVE_SIZE)
     Box   ``.center (3,)``, ``.size (3,)``, ``.rotation (3, 3)``; ``.to_structurenet()`` the 12 numbers
     """
     return obb.fit_obb(np.asarray(points, dtype=np.float64), min_relative_size=min_relative_size)
-
-
-def _reference_mesh(reference: Reference) -> Mesh:
-    ref = _acap.as_reference(reference)
-    return ref.vertices, ref.faces
-
-
-def encode(
-    vertices: ArrayLike,
-    reference: Reference = None,
-    faces: ArrayLike | None = None,
-    consistency: Literal["global", "greedy", "none"] = "global",
-    encoding: Literal["reference", "bounded", "exact"] = "bounded",
-) -> FloatArray:
-    """ACAP features of a deformed mesh relative to a reference with the same triangles.
-
-    Parameters
-    ----------
-    vertices : (n, 3) float
-      The deformed mesh, in the reference's vertex order.
-    reference : None, Template, ACAPReference or (vertices (n, 3), faces (m, 3)), optional
-      Default: the template box (n = 5402).
-    faces : (m, 3) int, optional
-      The deformed mesh's faces, if they may be numbered differently (a welded STL): its
-      vertices are put back in the reference's order when its triangles are the
-      reference's; otherwise an :class:`InputError`.
-    consistency : "global", "greedy" or "none"   how rotation logs are chosen
-    encoding : "bounded", "reference" or "exact"
-      ``"bounded"`` (default, what ``acapkit preprocess`` writes): the authors' one-ring
-      fits, corrected where needed so that :func:`decode` gives ``vertices`` back within
-      2.5e-3 of the diagonal (``acapkit.geometry.acap.ROUND_TRIP_TOLERANCE``). ``"reference"``: the
-      fits alone (the authors' released features; off by up to an edge length at sharp
-      creases). ``"exact"``: corrected to decode back to 1e-12.
-
-    Returns
-    -------
-    features : (n, 9) float   ``[K01, K02, K12, S00, S01, S02, S11, S12, S22]`` per vertex
-    """
-    ref_vertices, ref_faces = _reference_mesh(reference)
-    v = np.asarray(vertices, dtype=np.float64)
-    if faces is not None:
-        f = np.asarray(faces, dtype=np.int64)
-        if f.shape != ref_faces.shape or not np.array_equal(f, ref_faces):
-            v = meshio.match_vertex_order(v, f, ref_faces)
-            if v is None:
-                raise InputError("faces", "differ from the reference's (encode needs one topology)")
-    return _acap.encode(ref_vertices, ref_faces, v, consistency=consistency, encoding=encoding)
-
-
-def decode(features: ArrayLike, reference: Reference = None, center: ArrayLike | None = None) -> FloatArray:
-    """Vertex positions from ACAP features (one cached factorisation per reference).
-
-    Parameters
-    ----------
-    features : (n, 9) or (k, n, 9) float
-    reference : see :func:`encode`; default the template box
-    center : (3,) or (k, 3) float, optional   where each part's vertex mean goes
-
-    Returns
-    -------
-    vertices : (n, 3) or (k, n, 3) float
-    """
-    return _acap.decode(features, reference=reference, center=center)
 
 
 def register(

@@ -46,7 +46,7 @@ def run_demo(out_dir):
     timings["obb_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    features = acap.encode(template.vertices, template.faces, part)
+    features = acap.encode(part, template, encoding="reference")
     timings["encode_s"] = time.perf_counter() - t
     t = time.perf_counter()
     decoded = acap.decode(features, center=part.mean(axis=0))

@@ -201,9 +201,9 @@ def main():
     part = deform.twist(deform.bend(deform.taper(bar, 0.6), 0.8, toward=2), 3.0)
 
     print("== encode one part (5402 vertices), single thread")
-    t_enc = best_of(lambda: acap.encode(v, f, part))
+    t_enc = best_of(lambda: acap.encode(part, (v, f), encoding="reference"))
     t_loop = best_of(lambda: encode_per_vertex(v, f, part), repeat=2)
-    same = np.abs(encode_per_vertex(v, f, part)[:, 3:] - acap.encode(v, f, part)[:, 3:]).max()
+    same = np.abs(encode_per_vertex(v, f, part)[:, 3:] - acap.encode(part, (v, f), encoding="reference")[:, 3:]).max()
     print(f"  vectorised encode  {t_enc * 1e3:7.2f} ms   (target <= 20 ms)")
     print(f"  per-vertex loop    {t_loop * 1e3:7.2f} ms   baseline, same S to {same:.1e}")
     print(f"  speed-up           {t_loop / t_enc:7.1f} x")
@@ -213,16 +213,16 @@ def main():
     top = sheet[:, 1] > 0
     sheet[top] = sheet[top] @ rotations.exp_so3(np.array([np.pi / 2, 0.0, 0.0])).T
     for name, x in (("bent, tapered, twisted bar", part), ("folded sheet", sheet)):
-        t_plain = best_of(lambda x=x: acap.encode(v, f, x), repeat=3)
+        t_plain = best_of(lambda x=x: acap.encode(x, (v, f), encoding="reference"), repeat=3)
         print(f"  {name}: one-ring fits {t_plain * 1e3:5.1f} ms, round trip max "
-              f"{acap.round_trip(acap.encode(v, f, x), x).max():.1e} of the diagonal")
+              f"{acap.round_trip(acap.encode(x, (v, f), encoding='reference'), x).max():.1e} of the diagonal")
         for encoding in ("bounded", "exact"):
-            t = best_of(lambda x=x, e=encoding: acap.encode(v, f, x, encoding=e), repeat=3)
-            trip = acap.round_trip(acap.encode(v, f, x, encoding=encoding), x).max()
+            t = best_of(lambda x=x, e=encoding: acap.encode(x, (v, f), encoding=e), repeat=3)
+            trip = acap.round_trip(acap.encode(x, (v, f), encoding=encoding), x).max()
             print(f"    {encoding:8s} {t * 1e3:6.1f} ms ({t / t_plain:4.1f}x the fits), round trip max {trip:.1e}")
 
     print("== decode one part, after the factorisation, single thread")
-    features = acap.encode(v, f, part)
+    features = acap.encode(part, (v, f), encoding="reference")
     rhs = np.ascontiguousarray(ref.rhs(acap.deformation_from_features(features)[None])[1:])
     rhs_batch = np.ascontiguousarray(np.tile(rhs, (1, 4)))
     out_batch = np.empty_like(rhs_batch)

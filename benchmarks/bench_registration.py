@@ -129,7 +129,8 @@ def crease_table():
         cases.append((f"sharp, rows graded g={g}", folded(s), crease))
     print(f"{'fold':28s} {'crease spacing':>14s} {'rt mean':>8s} {'rt max':>8s}")
     for name, p, crease in cases:
-        decoded = acap.decode(acap.encode(sheet.vertices, faces, p), reference=sheet, center=p.mean(axis=0))
+        features = acap.encode(p, (sheet.vertices, faces), encoding="reference")
+        decoded = acap.decode(features, reference=sheet, center=p.mean(axis=0))
         e = np.linalg.norm(decoded - p, axis=1) / np.linalg.norm(np.ptp(p, axis=0))
         print(f"{name:28s} {crease:12.2f} h {e.mean():8.1e} {e.max():8.1e}")
 

@@ -44,7 +44,7 @@ def registered_pool():
     for name, build in procedural.PARTS.items():
         v, f = build()
         reg = registration.register(v, f)
-        feats = acap.encode(t.vertices, t.faces, reg.vertices)
+        feats = acap.encode(reg.vertices, t, encoding="reference")
         pool.append((name, reg.vertices, feats, reg.report))
     return pool
 

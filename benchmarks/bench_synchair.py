@@ -110,7 +110,7 @@ def _warm_up():
     from acapkit.geometry.template import get_template
 
     template = get_template()
-    acap.encode(template.vertices, template.faces, template.vertices)
+    acap.encode(template.vertices, template, encoding="reference")
 
 
 def _hours(seconds):

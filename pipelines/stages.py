@@ -164,7 +164,7 @@ def _compute(folder, shape_id, key, params, cache_root, shapes):
 def encode_parts(registered, encoding="bounded"):
     """ACAP features ``(k, 5402, 9)`` of registered parts ``(k, 5402, 3)``."""
     template = get_template()
-    return np.stack([acap.encode(template.vertices, template.faces, v, encoding=encoding) for v in registered])
+    return np.stack([acap.encode(v, template, encoding=encoding) for v in registered])
 
 
 def register_leaf(mesh, params, cache, source="part"):

@@ -28,17 +28,17 @@ def test_reproduces_the_authors_cpp_output():
     deformed, _ = meshio.load_mesh(fixture_path("acap_golden", "deformed.obj"))
     S_gold = np.loadtxt(fixture_path("acap_golden", "deformed.S.txt")).reshape(-1, 3, 3)
     K_gold = np.loadtxt(fixture_path("acap_golden", "deformed.LOGR.txt")).reshape(-1, 3, 3)
-    omega, S = acap.unpack_features(acap.encode(ref, faces, deformed))
+    omega, S = acap.unpack_features(acap.encode(deformed, (ref, faces), encoding="reference"))
     assert np.abs(S - S_gold).max() < 5e-5
     assert np.abs(rotations.skew(omega) - K_gold).max() < 2e-4
     assert np.abs(K_gold).max() > np.pi  # rotations beyond pi: consistency mattered
 
 
 def test_identity_and_channel_layout():
-    f = acap.encode(T.vertices, T.faces, T.vertices)
+    f = acap.encode(T.vertices, T, encoding="reference")
     assert np.abs(f - acap.IDENTITY_FEATURE).max() < 1e-12
     R = Rotation.from_rotvec([0.0, 0.0, 0.5]).as_matrix()
-    f = acap.encode(T.vertices, T.faces, T.vertices @ R.T)
+    f = acap.encode(T.vertices @ R.T, T, encoding="reference")
     # K01 = -theta a_z, K02 = theta a_y, K12 = -theta a_x
     assert np.allclose(f[:, :3], [-0.5, 0.0, 0.0], atol=1e-12)
     assert np.allclose(acap.pack_features(*acap.unpack_features(f)), f)
@@ -48,7 +48,7 @@ def test_identity_and_channel_layout():
 def test_similarity_round_trip(rotvec):
     R = Rotation.from_rotvec(rotvec).as_matrix()
     deformed = 1.7 * T.vertices @ R.T + np.array([1.0, -2.0, 0.5])
-    f = acap.encode(T.vertices, T.faces, deformed)
+    f = acap.encode(deformed, T, encoding="reference")
     decoded = acap.decode(f, center=deformed.mean(axis=0))
     assert np.abs(decoded - deformed).max() < 1e-9
     assert np.allclose(f[:, 3:], 1.7 * acap.IDENTITY_FEATURE[3:], atol=1e-9)
@@ -65,12 +65,12 @@ def test_similarity_round_trip(rotvec):
 )
 def test_smooth_deformations_decode_within_2e3(name, make):
     deformed = make(bar())
-    assert decode_error(deformed, acap.encode(T.vertices, T.faces, deformed)) < 2e-3, name
+    assert decode_error(deformed, acap.encode(deformed, T, encoding="reference")) < 2e-3, name
 
 
 def test_large_twist_decodes_within_5e3():
     deformed = deform.twist(bar(), 10.0, axis=1)
-    assert decode_error(deformed, acap.encode(T.vertices, T.faces, deformed)) < 5e-3
+    assert decode_error(deformed, acap.encode(deformed, T, encoding="reference")) < 5e-3
 
 
 def kinked_sheet(angle=np.pi / 2):
@@ -84,8 +84,8 @@ def kinked_sheet(angle=np.pi / 2):
 
 def test_exact_encoding_decodes_a_sharp_crease_back():
     sheet = kinked_sheet()
-    assert decode_error(sheet, acap.encode(T.vertices, T.faces, sheet)) > 5e-3  # the one-ring fits: 1.0e-2
-    exact = acap.encode(T.vertices, T.faces, sheet, encoding="exact")
+    assert decode_error(sheet, acap.encode(sheet, T, encoding="reference")) > 5e-3  # the one-ring fits: 1.0e-2
+    exact = acap.encode(sheet, T, encoding="exact")
     assert decode_error(sheet, exact) < 1e-10
     # no gradient is turned inside out by the correction (two were, before the reweighting)
     fitted = T.acap.deformation_gradients(sheet)
@@ -98,20 +98,20 @@ def test_exact_encoding_decodes_a_sharp_crease_back():
 def test_exact_encoding_keeps_the_fits_where_they_are_a_gradient_field():
     R = Rotation.from_rotvec([0.3, -1.2, 2.0]).as_matrix()
     similar = 1.7 * T.vertices @ R.T
-    exact = acap.encode(T.vertices, T.faces, similar, encoding="exact")
-    assert np.abs(exact - acap.encode(T.vertices, T.faces, similar)).max() < 1e-9
-    assert np.array_equal(acap.encode(T.vertices, T.faces, similar, encoding="bounded"),
-                          acap.encode(T.vertices, T.faces, similar))  # fmt: skip
+    exact = acap.encode(similar, T, encoding="exact")
+    assert np.abs(exact - acap.encode(similar, T, encoding="reference")).max() < 1e-9
+    assert np.array_equal(acap.encode(similar, T, encoding="bounded"),
+                          acap.encode(similar, T, encoding="reference"))  # fmt: skip
     bent = deform.bend(bar(), 1.2, axis=1, toward=0)  # decoded within 1e-3 from the fits
-    exact = acap.encode(T.vertices, T.faces, bent, encoding="exact")
+    exact = acap.encode(bent, T, encoding="exact")
     assert decode_error(bent, exact) < 1e-10
-    assert np.abs(exact - acap.encode(T.vertices, T.faces, bent)).mean() < 5e-3  # 2.8e-3
+    assert np.abs(exact - acap.encode(bent, T, encoding="reference")).mean() < 5e-3  # 2.8e-3
 
 
 def test_bounded_encoding_corrects_a_crease_just_to_the_tolerance():
     sheet = kinked_sheet()
     fits = T.acap.deformation_gradients(sheet)
-    trip = acap.round_trip(acap.encode(T.vertices, T.faces, sheet, encoding="bounded"), sheet)
+    trip = acap.round_trip(acap.encode(sheet, T, encoding="bounded"), sheet)
     # the decode is linear in the gradients: the fraction of the exact correction that is
     # needed lands the worst vertex on the tolerance (the fits: 1.0e-2)
     assert trip.max() == pytest.approx(acap.ROUND_TRIP_TOLERANCE, rel=1e-6)
@@ -140,7 +140,7 @@ def test_bounded_encoding_takes_the_share_of_a_correction_that_reflects_no_gradi
 
 def test_encode_names_an_unknown_encoding():
     with pytest.raises(ValueError, match="bounded"):
-        acap.encode(T.vertices, T.faces, T.vertices, encoding="smooth")
+        acap.encode(T.vertices, T, encoding="smooth")
 
 
 def test_reflection_keeps_a_rotation_and_decodes():
@@ -156,7 +156,7 @@ def test_reflection_keeps_a_rotation_and_decodes():
     eig = np.linalg.eigvalsh(S[flipped])
     sigma = np.linalg.svd(grads[flipped], compute_uv=False)
     assert np.allclose(eig[:, 0], -sigma[:, 2]) and (eig[:, 1] > 0).all()
-    assert decode_error(mirrored, acap.encode(T.vertices, T.faces, mirrored)) < 2e-3
+    assert decode_error(mirrored, acap.encode(mirrored, T, encoding="reference")) < 2e-3
 
 
 def test_polar_matches_svd(rng):
@@ -204,7 +204,7 @@ def test_root_far_from_identity_breaks_vertex_zero_greedy():
 
 def test_batch_decode_equals_single():
     parts = np.stack([
-        acap.encode(T.vertices, T.faces, deform.bend(bar(), a, toward=2)) for a in (0.2, 0.9, 1.5)
+        acap.encode(deform.bend(bar(), a, toward=2), T, encoding="reference") for a in (0.2, 0.9, 1.5)
     ])
     centers = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [-1.0, 0.5, 0.0]])
     batch = acap.decode(parts, center=centers)
@@ -216,7 +216,7 @@ def test_batch_decode_equals_single():
 
 
 def test_float32_features_decode_in_float32_within_their_precision():
-    f = np.stack([acap.encode(T.vertices, T.faces, deform.twist(bar(), a)) for a in (0.5, 3.0, 6.0)])
+    f = np.stack([acap.encode(deform.twist(bar(), a), T, encoding="reference") for a in (0.5, 3.0, 6.0)])
     assert acap.work_dtype(np.float16) == acap.work_dtype(np.float32) == np.float32
     assert acap.work_dtype(np.float64) == np.float64
     for dtype in (np.float32, np.float16):
@@ -285,21 +285,21 @@ def test_any_reference_mesh_round_trips(rng):
     v, f = box_mesh(segments=4, half_extent=1.0)
     v = v + rng.normal(scale=0.02, size=v.shape)  # irregular triangles, negative cotangents
     R = Rotation.from_rotvec([0.4, 0.1, -0.7]).as_matrix()
-    feats = acap.encode(v, f, 0.5 * v @ R.T)
+    feats = acap.encode(0.5 * v @ R.T, (v, f), encoding="reference")
     assert np.abs(acap.decode(feats, reference=(v, f)) - (0.5 * (v - v.mean(0)) @ R.T + v.mean(0))).max() < 1e-9
 
 
 def test_bad_inputs_name_the_reason():
     with pytest.raises(InputError, match="has 10 vertices"):
-        acap.encode(T.vertices, T.faces, np.zeros((10, 3)))
+        acap.encode(np.zeros((10, 3)), T, encoding="reference")
     bad = T.vertices.copy()
     bad[5] = np.nan
     with pytest.raises(InputError, match="NaN"):
-        acap.encode(T.vertices, T.faces, bad)
+        acap.encode(bad, T, encoding="reference")
     collapsed = T.vertices.copy()
     collapsed[T.faces[0]] = collapsed[T.faces[0, 0]]
     with pytest.raises(InputError, match="degenerate"):
-        acap.encode(collapsed, T.faces, T.vertices)
+        acap.encode(T.vertices, (collapsed, T.faces), encoding="reference")
     with pytest.raises(InputError, match=r"expected \(k, 5402, 9\)"):
         acap.decode(np.zeros((5402, 8)))
     with pytest.raises(InputError, match="NaN"):

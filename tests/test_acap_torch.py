@@ -14,7 +14,7 @@ T = get_template()
 def sample_features():
     bar = T.vertices * np.array([0.3, 2.0, 0.3])
     shapes = [deform.bend(bar, 1.0, toward=0), deform.twist(bar, 4.0), deform.taper(bar, 0.4) * 1.5]
-    return np.stack([acap.encode(T.vertices, T.faces, s) for s in shapes])
+    return np.stack([acap.encode(s, T, encoding="reference") for s in shapes])
 
 
 def test_matches_numpy_decode():
@@ -43,7 +43,8 @@ def test_gradient_flows_to_features():
 def test_gradcheck_small_mesh(backend, rng):
     v, faces = box_mesh(segments=2)
     decoder = ACAPDecoder(reference=(v, faces), backend=backend)
-    f = acap.encode(v, faces, v * np.array([1.0, 1.5, 0.7]) + rng.normal(scale=0.01, size=v.shape))
+    deformed = v * np.array([1.0, 1.5, 0.7]) + rng.normal(scale=0.01, size=v.shape)
+    f = acap.encode(deformed, (v, faces), encoding="reference")
     x = torch.tensor(f[None], requires_grad=True)
     assert torch.autograd.gradcheck(lambda y: decoder(y), (x,), eps=1e-6, atol=1e-6)
     assert np.abs(decoder(x).detach().numpy()[0] - acap.decode(f, reference=(v, faces))).max() < 1e-10

@@ -35,7 +35,7 @@ def test_template_obb_encode_decode_chain(tmp_path):
     assert run("encode", part, "-o", feats, "-q").exit_code == 0
     f = np.load(feats)
     assert f.shape == (5402, 9) and f.dtype == np.float64
-    bounded = acap.encode(T.vertices, T.faces, demo_part(), encoding="bounded")  # what preprocess writes
+    bounded = acap.encode(demo_part(), T, encoding="bounded")  # what preprocess writes
     assert np.abs(f - bounded).max() < 1e-6  # OBJ keeps 9 digits
 
     decoded = tmp_path / "d.obj"

@@ -64,7 +64,7 @@ def _features(tmp_path, array, name="f.npy"):
 
 
 def test_decode_of_overflowing_features_is_refused(tmp_path):
-    f = acap.encode(T.vertices, T.faces, demo_part())
+    f = acap.encode(demo_part(), T, encoding="reference")
     f[:] = 1e300
     out = tmp_path / "out.obj"
     line = error_line(invoke(main, "decode", _features(tmp_path, f), "-o", out))
@@ -72,7 +72,7 @@ def test_decode_of_overflowing_features_is_refused(tmp_path):
 
 
 def test_decode_with_a_nan_centre_is_refused(tmp_path):
-    f = acap.encode(T.vertices, T.faces, demo_part())
+    f = acap.encode(demo_part(), T, encoding="reference")
     out = tmp_path / "out.obj"
     line = error_line(invoke(main, "decode", _features(tmp_path, f), "-o", out, "--center", "nan", "0", "0"))
     assert "--center: must be three finite numbers" in line and not out.exists()
@@ -88,8 +88,8 @@ def test_decode_of_an_empty_file_names_it(tmp_path):
 
 
 def test_decode_of_k_parts_writes_k_meshes(tmp_path):
-    one = acap.encode(T.vertices, T.faces, demo_part())
-    f = np.stack([one, acap.encode(T.vertices, T.faces, T.vertices * 2)])
+    one = acap.encode(demo_part(), T, encoding="reference")
+    f = np.stack([one, acap.encode(T.vertices * 2, T, encoding="reference")])
     out = tmp_path / "out.obj"
     result = invoke(main, "decode", _features(tmp_path, f), "-o", out)
     assert result.exit_code == 0, result.output

@@ -65,7 +65,7 @@ def chair_record(shape_id, seed=0):
     nodes = tree.nodes()
     leaf_idx = [k for k, n in enumerate(nodes) if n.is_leaf]
     vertices = np.array([nodes[k].mesh[0] for k in leaf_idx])
-    features = np.array([acap.encode(T.vertices, T.faces, v) for v in vertices])
+    features = np.array([acap.encode(v, T, encoding="reference") for v in vertices])
     reports = [{"chamfer_mean": float(rng.uniform(1e-3, 5e-3)), "hausdorff": float(rng.uniform(0.01, 0.03)),
                 "inverted_triangles": int(rng.integers(0, 3)), "min_det": 0.5, "seconds": np.float64(1.5)}
                for _ in leaf_idx]  # fmt: skip
@@ -383,7 +383,7 @@ def dsgnet_shape(folder, shape_id, seed):
         R = rotations.exp_so3(axis / np.linalg.norm(axis) * angle)
         scale = rng.uniform(0.3, 1.5)
         v = scale * T.vertices @ R.T + rng.normal(size=3)
-        f = acap.encode(T.vertices, T.faces, v)
+        f = acap.encode(v, T, encoding="reference")
         r = ids[name]
         logr[r], S[r], parts_v[r] = f[:, :3], f[:, 3:], v
     node = lambda name, label, children=None: {"id": ids[name], "label": label,

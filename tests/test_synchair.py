@@ -148,7 +148,7 @@ def test_round_section_maps_the_caps_smoothly_enough_for_acap():
     # a seat's one-ring fits decoded back only to 1.0e-2 of its diagonal (now 3.4e-3)
     seat = sc.Slab((0.0, 0.45, 0.0), (0.5, 0.03, 0.42), 0.01, 0.05).map(2.0 * get_template().vertices)
     T = get_template()
-    assert acap.round_trip(acap.encode(T.vertices, T.faces, seat), seat).max() < 5e-3
+    assert acap.round_trip(acap.encode(seat, T, encoding="reference"), seat).max() < 5e-3
 
 
 def test_contacts_and_clearances_hold_for_every_geometry():

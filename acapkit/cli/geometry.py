@@ -116,7 +116,7 @@ def encode(deformed, reference, output, consistency, encoding, quiet):
         _check_deformed(deformed, vertices)
         try:
             with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported below, in one line
-                features = acap.encode(ref_vertices, ref_faces, vertices, consistency=consistency, encoding=encoding)
+                features = acap.encode(vertices, (ref_vertices, ref_faces), consistency=consistency, encoding=encoding)
         except np.linalg.LinAlgError:
             features = None
         if features is None or not np.isfinite(features).all():

@@ -122,7 +122,7 @@ def acap_round_trip(registered, encoding="bounded"):
     """
     t = get_template()
     x = np.asarray(registered, dtype=np.float64)
-    return acap.round_trip(acap.encode(t.vertices, t.faces, x, encoding=encoding), x, reference=t)
+    return acap.round_trip(acap.encode(x, t, encoding=encoding), x, reference=t)
 
 
 def count_inverted(registered, gradients=None):

@@ -31,7 +31,7 @@ def info(device, quiet):
     except (RuntimeError, AssertionError) as exc:
         raise click.ClickException(f"device {device}: not available ({exc})") from None
     template = get_template()
-    features = acap.encode(template.vertices, template.faces, demo_part())
+    features = acap.encode(demo_part(), template, encoding="reference")
     expected = acap.decode(features)
     decoder = ACAPDecoder().to(dev)
     x = torch.tensor(features[None], dtype=torch.float32, device=dev)

@@ -1,5 +1,12 @@
 """The two verbs: ACAP features of a deformed mesh (:func:`encode`) and vertex positions from
-them (:func:`decode`), with :func:`round_trip` to measure how far one undoes the other."""
+them (:func:`decode`), with :func:`round_trip` to measure how far one undoes the other.
+
+These are ``acapkit.encode`` and ``acapkit.decode`` themselves (docs/api.md).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
 
 import numpy as np
 
@@ -7,49 +14,62 @@ from acapkit.errors import InputError
 from acapkit.geometry import rotations
 from acapkit.geometry.acap.channels import N_CHANNELS, pack_features, polar
 from acapkit.geometry.acap.logs import consistent_log, greedy_log
-from acapkit.geometry.acap.reference import ROUND_TRIP_TOLERANCE, as_reference, reference_for
+from acapkit.geometry.acap.reference import ROUND_TRIP_TOLERANCE, as_reference
+from acapkit.io import meshes as meshio
+from acapkit.typed import ArrayLike, FloatArray
 
 #: :func:`encode`'s choices of gradients: the authors' fits, bounded, exact.
 ENCODINGS = ("reference", "bounded", "exact")
 
+#: What ``reference`` may be: None (the template box), a Template, an ACAPReference or (vertices, faces).
+Reference = Any
+
 
 def encode(
-    reference_vertices,
-    faces,
-    deformed_vertices,
-    consistency="global",
-    encoding="reference",
-    tolerance=ROUND_TRIP_TOLERANCE,
-):
-    """ACAP features of a deformed mesh relative to a reference with the same faces.
+    vertices: ArrayLike,
+    reference: Reference = None,
+    faces: ArrayLike | None = None,
+    consistency: Literal["global", "greedy", "none"] = "global",
+    encoding: Literal["bounded", "reference", "exact"] = "bounded",
+    tolerance: float = ROUND_TRIP_TOLERANCE,
+) -> FloatArray:
+    """ACAP features of a deformed mesh relative to a reference with the same triangles.
 
     Parameters
     ----------
-    reference_vertices : (n, 3) float
-    faces : (m, 3) int
-    deformed_vertices : (n, 3) float
+    vertices : (n, 3) float
+      The deformed mesh, in the reference's vertex order.
+    reference : None, Template, ACAPReference or (vertices (n, 3), faces (m, 3)), optional
+      The undeformed mesh; default the template box (n = 5402).
+    faces : (m, 3) int, optional
+      The deformed mesh's faces, if they may be numbered differently (a welded STL): its
+      vertices are put back in the reference's order when its triangles are the
+      reference's; otherwise an :class:`~acapkit.errors.InputError`.
     consistency : {"global", "greedy", "none"}
       How rotation logs are chosen: :func:`consistent_log` (default),
       :func:`greedy_log` rooted at the smallest rotation, or principal logs.
-    encoding : {"reference", "bounded", "exact"}
-      ``"reference"`` (default): the authors' one-ring fits, whose decode is off by up to
-      about an edge length at sharp creases (1.2e-2 of the diagonal on an L-shaped part).
-      ``"bounded"``: those fits corrected just far enough to decode within ``tolerance``
-      (:meth:`ACAPReference.bounded_gradients`; what ``acapkit preprocess`` writes).
-      ``"exact"``: corrected to decode back to ``deformed_vertices`` to 1e-12
+    encoding : {"bounded", "reference", "exact"}
+      ``"bounded"`` (default, what ``acapkit preprocess`` writes): the authors' one-ring
+      fits, corrected just far enough that :func:`decode` gives ``vertices`` back within
+      ``tolerance`` (:meth:`ACAPReference.bounded_gradients`). ``"reference"``: the fits
+      alone (the authors' released features), whose decode is off by up to about an edge
+      length at sharp creases (1.2e-2 of the diagonal on an L-shaped part). ``"exact"``:
+      corrected to decode back to ``vertices`` to 1e-12
       (:meth:`ACAPReference.closed_gradients`).
     tolerance : float
       For ``"bounded"``: the largest round trip over the bounding-box diagonal (a tenth
-      of it on average).
+      of it on average; default :data:`ROUND_TRIP_TOLERANCE`).
 
     Returns
     -------
-    features : (n, 9) float
+    features : (n, 9) float   ``[K01, K02, K12, S00, S01, S02, S11, S12, S22]`` per vertex
     """
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {ENCODINGS}, not {encoding!r}")
-    ref = reference_for(reference_vertices, faces)
-    deformed = np.asarray(deformed_vertices, dtype=np.float64)
+    ref = as_reference(reference)
+    deformed = np.asarray(vertices, dtype=np.float64)
+    if faces is not None:
+        deformed = _in_reference_order(deformed, faces, ref.faces)
     if deformed.shape != ref.vertices.shape:
         raise InputError("deformed", f"has {deformed.shape[0]} vertices, the reference has {len(ref.vertices)}")
     if not np.isfinite(deformed).all():
@@ -73,7 +93,30 @@ def encode(
     return pack_features(omega, S)
 
 
-def decode(features, reference=None, center=None, chunk=4, check_finite=True):
+def _in_reference_order(vertices, faces, reference_faces):
+    """``vertices (n, 3)`` of a mesh with ``faces (m, 3)`` renumbered to the reference's order.
+
+    Raises
+    ------
+    InputError
+      The triangles are not the reference's.
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    if f.shape == reference_faces.shape and np.array_equal(f, reference_faces):
+        return vertices
+    ordered = meshio.match_vertex_order(vertices, f, reference_faces)
+    if ordered is None:
+        raise InputError("faces", "differ from the reference's (encode needs one topology)")
+    return ordered
+
+
+def decode(
+    features: ArrayLike,
+    reference: Reference = None,
+    center: ArrayLike | None = None,
+    chunk: int = 4,
+    check_finite: bool = True,
+) -> FloatArray:
     """Vertex positions from ACAP features.
 
     Parameters
