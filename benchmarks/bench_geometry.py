@@ -1,7 +1,8 @@
 """Geometry-core figures: template caches, encode, decode, batched decode, consistency, OBB.
 
-Run: python benchmarks/bench_geometry.py [--parts 1000]
-Prints each figure beside the baseline it is compared with, and the ratio, from one run.
+Run: python benchmarks/bench_geometry.py [--parts 1000] [--rounds 5] [--results DIR | --no-results]
+Prints each figure beside the baseline it is compared with, and the ratio, from one run,
+and writes them to benchmarks/results/geometry.json.
 Single-threaded (BLAS and OpenMP pinned to one thread before numpy loads).
 """
 
@@ -16,6 +17,7 @@ import time  # noqa: E402
 import tracemalloc  # noqa: E402
 
 import numpy as np  # noqa: E402
+from results import add_options, description_of, figure, write_result  # noqa: E402
 
 from acapkit.geometry import (
     acap,  # noqa: E402
@@ -176,7 +178,9 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--parts", type=int, default=1000, help="parts in the batched decode")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds of each batched decode")
+    add_options(parser)
     args = parser.parse_args()
+    rows = []
 
     print("== template caches (one-time, per process)")
     t = time.perf_counter()
@@ -196,6 +200,13 @@ def main():
           f"LU factorisation {t_factor * 1e3:.1f} ms, factor memory {ref.factor_nbytes() / 2**20:.2f} MiB "
           f"(dense inverse would be {(len(v) - 1) ** 2 * 8 / 2**20:.0f} MiB); Cholesky (cholespy) "
           f"{t_chol * 1e3:.1f} ms, {chol_mib:.1f} MiB (process RSS growth)")  # fmt: skip
+    rows += [
+        figure("template: encode moments + operators", t_ref * 1e3, "ms"),
+        figure("template: LU factorisation", t_factor * 1e3, "ms"),
+        figure("template: Cholesky factorisation", t_chol * 1e3, "ms"),
+        figure("template: LU factor memory", ref.factor_nbytes() / 2**20, "MiB",
+               baseline=(len(v) - 1) ** 2 * 8 / 2**20, baseline_name="dense inverse"),
+    ]  # fmt: skip
 
     bar = v * np.array([0.3, 2.0, 0.3])
     part = deform.twist(deform.bend(deform.taper(bar, 0.6), 0.8, toward=2), 3.0)
@@ -207,6 +218,8 @@ def main():
     print(f"  vectorised encode  {t_enc * 1e3:7.2f} ms   (target <= 20 ms)")
     print(f"  per-vertex loop    {t_loop * 1e3:7.2f} ms   baseline, same S to {same:.1e}")
     print(f"  speed-up           {t_loop / t_enc:7.1f} x")
+    rows.append(figure("encode one part (5402 vertices)", t_enc * 1e3, "ms", baseline=t_loop * 1e3,
+                       baseline_name="per-vertex loop", target=20.0))  # fmt: skip
 
     print("== corrected encodings: the fits corrected to decode back (acap.encode(..., encoding=...)), single thread")
     sheet = v * np.array([2.0, 2.0, 0.02])  # a thin sheet folded 90 degrees along a vertex row
@@ -214,12 +227,17 @@ def main():
     sheet[top] = sheet[top] @ rotations.exp_so3(np.array([np.pi / 2, 0.0, 0.0])).T
     for name, x in (("bent, tapered, twisted bar", part), ("folded sheet", sheet)):
         t_plain = best_of(lambda x=x: acap.encode(v, f, x), repeat=3)
-        print(f"  {name}: one-ring fits {t_plain * 1e3:5.1f} ms, round trip max "
-              f"{acap.round_trip(acap.encode(v, f, x), x).max():.1e} of the diagonal")
+        trip_plain = acap.round_trip(acap.encode(v, f, x), x).max()
+        print(f"  {name}: one-ring fits {t_plain * 1e3:5.1f} ms, round trip max {trip_plain:.1e} of the diagonal")
         for encoding in ("bounded", "exact"):
             t = best_of(lambda x=x, e=encoding: acap.encode(v, f, x, encoding=e), repeat=3)
             trip = acap.round_trip(acap.encode(v, f, x, encoding=encoding), x).max()
             print(f"    {encoding:8s} {t * 1e3:6.1f} ms ({t / t_plain:4.1f}x the fits), round trip max {trip:.1e}")
+            rows += [
+                figure(f"{encoding} encode, {name}", t * 1e3, "ms", baseline=t_plain * 1e3, baseline_name="the fits"),
+                figure(f"{encoding} encode round trip max, {name}", trip, "of diagonal", baseline=trip_plain,
+                       baseline_name="the fits"),
+            ]  # fmt: skip
 
     print("== decode one part, after the factorisation, single thread")
     features = acap.encode(v, f, part)
@@ -232,6 +250,7 @@ def main():
     print(f"  decode             {t_dec * 1e3:7.2f} ms   (target <= 3 ms)")
     print(f"  one pair of triangular solves (3 right-hand sides): SuperLU {t_floor * 1e3:.2f} ms, "
           f"Cholesky {t_chol * 1e3:.2f} ms -> decode / Cholesky solve = {t_dec / t_chol:.2f}")  # fmt: skip
+    rows.append(figure("decode one part", t_dec * 1e3, "ms", target=3.0))
 
     print(f"== batched decode of {args.parts} parts (CPU seconds of this process, wall and kernel seconds in brackets; "
           f"best of {args.rounds} rounds, new and baseline interleaved)")  # fmt: skip
@@ -280,6 +299,18 @@ def main():
           f"at 3.2 rad, so float64 sin and cos, not the Taylor polynomials; ratio {trig[0] / f64[0]:.2f}")  # fmt: skip
     print(f"  numpy, SuperLU       {per_part(superlu)}   older baseline: float64 T, the 340k-entry rhs "
           f"operator and SuperLU 4-column solves; same result to {same_lu:.1e}")  # fmt: skip
+    ms = 1e3 / args.parts
+    rows += [
+        figure("batched decode, numpy float32 (CPU)", f32[0] * ms, "ms/part", baseline=before[0] * ms,
+               baseline_name="float64 throughout, before", target=0.7),
+        figure("batched decode, numpy float64 (CPU)", f64[0] * ms, "ms/part", baseline=before[0] * ms,
+               baseline_name="float64 throughout, before", target=0.7),
+        figure("batched decode, numpy float64 (CPU)", f64[0] * ms, "ms/part", baseline=trig[0] * ms,
+               baseline_name="float64 sin and cos"),
+        figure("batched decode, numpy float32 (CPU)", f32[0] * ms, "ms/part", baseline=superlu[0] * ms,
+               baseline_name="SuperLU 4-column solves"),
+        figure("batched decode float32 vs float64", same, "of diagonal"),
+    ]  # fmt: skip
     t_solve = best_of(lambda: ref.solve_pinned(rhs_batch, out=out_batch), repeat=5) / 4
     print(f"  floor: the Cholesky solve of 4 parts' 12 columns {t_solve * 1e3:.3f} ms/part (wall, best of 5)")
     print(f"  memory: peak {peaks[0]:.1f} MiB of numpy temporaries and output decoding 64 parts "
@@ -304,6 +335,8 @@ def main():
                   "(acapkit's numpy decode, no gradient)")  # fmt: skip
             print(f"  torch {name:7s} before {per_part(old)}   baseline: chunks of {decoder.chunk}, numpy T, "
                   f"torch product, solve and re-centring; same result to {same:.1e} of the diagonal; ratio {old[0] / new[0]:.2f}")  # fmt: skip
+            rows.append(figure(f"batched decode, torch {name}, no gradient (CPU)", new[0] * ms, "ms/part",
+                               baseline=old[0] * ms, baseline_name=f"chunks of {decoder.chunk}, before"))  # fmt: skip
     except ImportError:
         print("  torch  not installed")
 
@@ -318,6 +351,9 @@ def main():
             acap.greedy_log(axis, theta, ref.edges), acap.consistent_log(axis, theta, ref.edges))]  # fmt: skip
         print(f"  {angle:6.1f} {rough[0]:10.1f} {rough[1]:10.1f} {rough[2]:10.1f} {rough[3]:10.1f} "
               f"{rough[3] / rough[2]:16.3f}")  # fmt: skip
+        if angle in (3.0, 6.5, 10.0):
+            rows.append(figure(f"rotation-log roughness, bar twisted {angle:g} rad", rough[3], "",
+                               baseline=rough[2], baseline_name="greedy, best root"))  # fmt: skip
 
     print("== OBB: hull-based fit vs the PCA box (StructureNet), volume and time")
     rng = np.random.default_rng(0)
@@ -339,6 +375,16 @@ def main():
             ratios.append(obb.pca_obb(p).volume / box.volume)
         print(f"  {name:16s} PCA volume / hull volume: median {np.median(ratios):.3f}, "
               f"max {np.max(ratios):.3f} (20 shapes); fit {np.median(times) * 1e3:.1f} ms")
+        rows += [
+            figure(f"OBB volume / PCA box volume, {name} (median of 20)", np.median(1.0 / np.array(ratios)), "",
+                   baseline=1.0, baseline_name="PCA box"),
+            figure(f"OBB fit, {name} (median of 20)", np.median(times) * 1e3, "ms"),
+        ]  # fmt: skip
+
+    path = write_result("geometry", rows, args.results, enabled=not args.no_results,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Shape-metric figures: coverage / quality of 1000 generated vs 1000 reference shapes.
 
-Run: python benchmarks/bench_metrics.py [--n 1000] [--points 2048] [--workers 2]
+Run: python benchmarks/bench_metrics.py [--n 1000] [--points 2048] [--workers 2] [--results DIR | --no-results]
 
 Shapes are SynChair chairs (coarse tessellation): the references are structures 0..53 x
 geometries 0.., the "generated" set the same structures with other geometries (1000..),
@@ -15,6 +15,7 @@ import argparse
 import time
 
 import numpy as np
+from results import add_options, description_of, figure, write_result
 from scipy.spatial.distance import cdist
 
 from acapkit import metrics
@@ -54,6 +55,7 @@ def main():
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--baseline", type=int, default=20, help="baseline on a b x b subset of pairs")
     parser.add_argument("--check", type=int, default=40, help="exactness check on a c x c subset")
+    add_options(parser)
     args = parser.parse_args()
     n, p = args.n, args.points
 
@@ -81,6 +83,13 @@ def main():
           f"-> {kd_total:8.0f} s extrapolated to {pairs} pairs, {kd_total / wall:6.1f} x slower")  # fmt: skip
     print(f"  naive, every pair dense matrix:  {dense_wall / k * 1e3:.2f} ms/pair on {k} pairs "
           f"-> {dense_total:8.0f} s extrapolated, {dense_total / wall:6.1f} x slower")  # fmt: skip
+    rows = [
+        figure(f"coverage_quality, {n} x {n} shapes, {p} points", wall, "s", baseline=kd_total,
+               baseline_name=f"every pair with KD-trees, extrapolated from {b}x{b}"),
+        figure(f"coverage_quality, {n} x {n} shapes, {p} points", wall, "s", baseline=dense_total,
+               baseline_name=f"every pair, dense matrix, extrapolated from {k}"),
+        figure("pairs started", 100 * cq.pairs_computed / pairs, "% of pairs"),
+    ]  # fmt: skip
 
     c = min(args.check, n)
     brute = metrics.coverage_quality_from_matrix(metrics.chamfer_matrix(gens[:c], refs[:c]))
@@ -90,10 +99,16 @@ def main():
             and brute.coverage == fast.coverage and brute.quality == fast.quality)  # fmt: skip
     print(f"  exact on {c}x{c}: same nearest neighbours and scores as brute force: {same} "
           f"({fast.pairs_computed} of {c * c} pairs started)")  # fmt: skip
+    rows.append(figure(f"same neighbours and scores as brute force on {c}x{c}", same, "", target=True, better=None))
 
     (value, emd_wall, _) = timed(lambda: metrics.emd(gens[0], refs[0]))
     print(f"== one pair, {p} points: CD {metrics.chamfer(gens[0], refs[0]) * 1e3:.3f} x1e-3, "
           f"EMD {value * 1e2:.3f} x1e-2 (exact EMD in {emd_wall:.2f} s)")  # fmt: skip
+    rows.append(figure(f"exact EMD of one pair, {p} points", emd_wall, "s"))
+    path = write_result("metrics", rows, args.results, enabled=not args.no_results,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 if __name__ == "__main__":

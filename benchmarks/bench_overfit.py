@@ -1,7 +1,8 @@
 """Overfit: does DSG-Net decode each training shape to its own tree?
 
     python benchmarks/bench_overfit.py [--structures 0-3] [--steps 400] [--batch-size 12] \
-        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--acap-encoding bounded] [--precision float32] [--out DIR]
+        [--no-cycle] [--every 100] [--seed 0] [--lr 1e-3] [--acap-encoding bounded] [--precision float32] [--out DIR] \
+        [--results DIR | --no-results]   (writes benchmarks/results/overfit[-nocycle].json)
 
 Builds SynChair shards of four structures x four geometries (12 train shapes), trains
 ``--steps`` steps on them, and every ``--every`` steps decodes every training shape from
@@ -20,6 +21,7 @@ import tempfile
 import time
 
 import torch
+from results import add_options, description_of, figure, write_result
 
 from acapkit.datasets import synchair
 from dsgnet.evaluate import evaluate_mix, evaluate_reconstruction
@@ -78,6 +80,7 @@ def main():
     ap.add_argument("--out", help="folder for the shards and the run (default: a temporary one)")
     ap.add_argument("--weight", action="append", default=[], metavar="TERM=W", help="override a loss weight")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a Config field")
+    add_options(ap)
     args = ap.parse_args()
     folder = args.out or tempfile.mkdtemp(prefix="bench_overfit_")
     os.makedirs(folder, exist_ok=True)
@@ -110,6 +113,20 @@ def main():
               f"{rep['his']:>6.3f} {cd:>9} {mix['exact']:>6}/{mix['n']:<2} {mix['cd'] * 1e3:>7.3f}  {rep['parts']}",
               flush=True)  # fmt: skip
     print("target: HIS = 0 for >= 11 of 12, mean CD <= 1.5 x1e-3 (mix: the structure of A with the geometry of B)")
+    rows = [
+        figure(f"shapes decoded to their own tree (HIS 0) of {rep['n']}, step {stop}", rep["exact"], "shapes",
+               target=rep["n"] - 1, better="higher"),
+        figure(f"mean CD of the decoded training shapes, step {stop}",
+               None if rep["cd"] is None else rep["cd"] * 1e3, "x1e-3", target=1.5),
+        figure(f"mixes with HIS 0 of {mix['n']}, step {stop}", mix["exact"], "mixes", better="higher"),
+        figure(f"mean CD of the mixes, step {stop}", mix["cd"] * 1e3, "x1e-3"),
+        figure(f"training time, {stop} steps", seconds, "s"),
+    ]  # fmt: skip
+    name = "overfit-nocycle" if args.no_cycle else "overfit"
+    path = write_result(name, rows, args.results, enabled=not args.no_results, gpu=False,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 if __name__ == "__main__":

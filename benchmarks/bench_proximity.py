@@ -1,7 +1,7 @@
 """Point-to-mesh distances: libigl's AABB (acapkit.geometry.proximity) beside the numpy search it
 replaced (kept as the oracle), and libigl's cotangent Laplacian and edges beside ours.
 
-Run: python benchmarks/bench_proximity.py
+Run: python benchmarks/bench_proximity.py [--results DIR | --no-results]
 Single thread. Times are CPU seconds of this process (best of 3), the figure to read on a
 shared machine. Queries: 10,000 surface samples (what the quality report sends) and
 10,000 points in the bounding box grown by 30%.
@@ -12,9 +12,11 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
+import argparse  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from results import add_options, description_of, figure, write_result  # noqa: E402
 
 from acapkit import registration  # noqa: E402
 from acapkit.datasets import procedural
@@ -34,6 +36,10 @@ def cpu_best(fn, repeat=3):
 
 
 def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_options(parser)
+    args = parser.parse_args()
+    rows = []
     rng = np.random.default_rng(0)
     t = get_template()
     meshes = {
@@ -57,6 +63,8 @@ def main():
             t_igl, d_igl = cpu_best(lambda: tree.distance(p))
             print(f"{name:18s} {len(f):6d} {qname:>8s} {t_np:8.4f} {t_igl:8.4f} {t_tree:8.4f} "
                   f"{t_np / (t_igl + t_tree):6.1f} {np.abs(d_np - d_igl).max():9.1e}")  # fmt: skip
+            rows.append(figure(f"10k point distances, {name}, {qname} queries (query + tree build, CPU)",
+                               t_igl + t_tree, "s", baseline=t_np, baseline_name="numpy search"))  # fmt: skip
     print("x: numpy / (igl query + tree build); max diff: largest |distance difference|")
 
     print("== quality report of a registration (10k samples per side, two trees)")
@@ -69,6 +77,8 @@ def main():
         t_np, _ = cpu_best(lambda: (points_to_mesh_distance_reference(a, v, f),
                                     points_to_mesh_distance_reference(b, reg.vertices, t.faces)))  # fmt: skip
         print(f"  {name:18s} report {t_igl:.3f} s in all; its two distance queries in numpy alone {t_np:.3f} s")
+        rows.append(figure(f"registration quality report, {name} (CPU)", t_igl, "s", baseline=t_np,
+                           baseline_name="its two queries in numpy alone"))  # fmt: skip
 
     print("== template cotangent Laplacian and edges")
     t_ours, _ = cpu_best(lambda: topology.laplacian(*topology.cotangent_weights(t.vertices, t.faces), len(t.vertices)))
@@ -82,8 +92,17 @@ def main():
         t_e_igl, _ = cpu_best(lambda: igl.edges(t.faces))
         print(f"  Laplacian: ours {t_ours * 1e3:.2f} ms, igl.cotmatrix {t_igl * 1e3:.2f} ms (max |entry| difference {diff:.1e})")
         print(f"  edges: ours {t_e_ours * 1e3:.2f} ms, igl.edges {t_e_igl * 1e3:.2f} ms")
+        rows += [
+            figure("template cotangent Laplacian (CPU)", t_ours * 1e3, "ms", baseline=t_igl * 1e3,
+                   baseline_name="igl.cotmatrix"),
+            figure("template edges (CPU)", t_e_ours * 1e3, "ms", baseline=t_e_igl * 1e3, baseline_name="igl.edges"),
+        ]  # fmt: skip
     except ImportError:
         print("  libigl not installed")
+    path = write_result("proximity", rows, args.results, enabled=not args.no_results,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 if __name__ == "__main__":

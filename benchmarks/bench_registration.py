@@ -2,6 +2,7 @@
 CAD-like low-poly parts and flat parts.
 
 Run: python benchmarks/bench_registration.py [--skip-baseline] [--only smooth|cad|flat|crease] [--compare REV]
+     [--results DIR | --no-results]   (writes benchmarks/results/registration[-ONLY].json)
 Both methods start from the template placed in the part's OBB and are scored by the
 same quality report (symmetric Chamfer mean distance and Hausdorff on 10k samples per
 side, over the bounding-box diagonal; inverted triangles). Single thread. For the CAD
@@ -28,6 +29,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
+from results import add_options, description_of, figure, write_result  # noqa: E402
 
 from acapkit import registration  # noqa: E402
 from acapkit.datasets import procedural
@@ -71,8 +73,9 @@ def registration_at(revision):
     return module
 
 
-def cad_table(parts, versions):
-    """One row per part and version (``{label: registration module}``), versions alternating."""
+def cad_table(parts, versions, rows):
+    """One row per part and version (``{label: registration module}``), versions alternating;
+    the current version's figures are appended to ``rows``."""
     print(f"{'part':18s} {'version':>8s} {'faces':>5s} {'cpu s':>6s} {'start':>7s} {'inv':>4s} {'min det':>8s} "
           f"{'chamfer':>9s} {'hausdorff':>9s} {'rt mean':>8s} {'rt max':>8s}")  # fmt: skip
     for name, build in parts.items():
@@ -84,9 +87,12 @@ def cad_table(parts, versions):
             print(f"{name:18s} {label:>8s} {len(f):5d} {cpu:6.2f} {r['start']:>7s} {r['inverted_triangles']:4d} "
                   f"{r['min_det']:8.1e} {r['chamfer_mean']:9.2e} {r['hausdorff']:9.2e} "
                   f"{r['acap_roundtrip_mean']:8.1e} {r['acap_roundtrip_max']:8.1e}", flush=True)  # fmt: skip
+            if label == "now":
+                rows += [figure(f"{name}: CPU", cpu, "s"), figure(f"{name}: Chamfer", r["chamfer_mean"], "of diagonal"),
+                         figure(f"{name}: inverted triangles", r["inverted_triangles"], "", target=0)]  # fmt: skip
 
 
-def crease_table():
+def crease_table(rows):
     """The ACAP round trip of the template's x = -0.25 face alone (a 31 x 31 grid sheet,
     spacing h = 1/60) folded 90 degrees about a line across it: sharp on a vertex row,
     halfway between two rows (one edge cuts the corner off), rounded with radius r, or
@@ -132,6 +138,7 @@ def crease_table():
         decoded = acap.decode(acap.encode(sheet.vertices, faces, p), reference=sheet, center=p.mean(axis=0))
         e = np.linalg.norm(decoded - p, axis=1) / np.linalg.norm(np.ptp(p, axis=0))
         print(f"{name:28s} {crease:12.2f} h {e.mean():8.1e} {e.max():8.1e}")
+        rows.append(figure(f"crease round trip max, {name}", e.max(), "of diagonal"))
 
 
 def main():
@@ -139,10 +146,17 @@ def main():
     parser.add_argument("--skip-baseline", action="store_true", help="only our registration")
     parser.add_argument("--only", choices=("smooth", "cad", "flat", "crease"), help="one part set")
     parser.add_argument("--compare", metavar="REV", help="CAD and flat parts also with registration.py at REV")
+    add_options(parser)
     args = parser.parse_args()
+    rows = []
+    result_name = "registration" + (f"-{args.only}" if args.only else "")
     if args.only == "crease":
         print("== a 90-degree crease on one template face (ACAP round trip only, over the sheet's diagonal)")
-        crease_table()
+        crease_table(rows)
+        path = write_result(result_name, rows, args.results, enabled=not args.no_results,
+                            description=description_of(__doc__))  # fmt: skip
+        if path:
+            print(f"results: {path}")
         return
     versions = {"now": registration}
     if args.compare:
@@ -151,11 +165,16 @@ def main():
         module.register(*procedural.cylinder())  # build the template caches once
     if args.only in (None, "cad"):
         print("== CAD-like low-poly parts (acapkit.datasets.procedural.CAD_PARTS, the L-bracket, a T soup)")
-        cad_table({**procedural.CAD_PARTS, "L-bracket": procedural.l_bracket, "T soup": procedural.t_soup}, versions)
+        cad_table({**procedural.CAD_PARTS, "L-bracket": procedural.l_bracket, "T soup": procedural.t_soup}, versions,
+                  rows)  # fmt: skip
     if args.only in (None, "flat"):
         print("== flat parts (zero thickness)")
-        cad_table(flat_parts(), versions)
+        cad_table(flat_parts(), versions, rows)
     if args.only not in (None, "smooth"):
+        path = write_result(result_name, rows, args.results, enabled=not args.no_results,
+                            description=description_of(__doc__))  # fmt: skip
+        if path:
+            print(f"results: {path}")
         return
     print("== procedural parts")
     if not args.skip_baseline:
@@ -184,6 +203,11 @@ def main():
             ratio = b["chamfer_mean"] / r["chamfer_mean"] if r["chamfer_mean"] > 1e-9 else float("nan")
             line += (f" | {seconds:8.2f} {b['chamfer_mean']:9.2e} {b['inverted_triangles']:5d} | "
                      f"{seconds / r['seconds']:6.1f} {ratio:7.1f}")  # fmt: skip
+        rows.append(figure(f"{name}: seconds", r["seconds"], "s", baseline=None if args.skip_baseline else seconds,
+                           baseline_name="trimesh nricp_amberg"))  # fmt: skip
+        rows.append(figure(f"{name}: Chamfer", r["chamfer_mean"], "of diagonal",
+                           baseline=None if args.skip_baseline else b["chamfer_mean"],
+                           baseline_name="trimesh nricp_amberg"))  # fmt: skip
         print(line, flush=True)
     print("time x: baseline seconds / ours; error x: baseline chamfer / ours (higher is better for us;")
     print("nan where ours is exact: the thin panel is a box, which the OBB start already fits)")
@@ -195,6 +219,11 @@ def main():
     r = registration.register(v, np.asarray(big.faces)).report
     print(f"1.3M-triangle ellipsoid: {time.perf_counter() - t:.1f} s in all (registration {r['seconds']:.1f} s), "
           f"chamfer {r['chamfer_mean']:.2e}, inverted {r['inverted_triangles']}")  # fmt: skip
+    rows.append(figure("1.3M-triangle ellipsoid: registration", r["seconds"], "s"))
+    path = write_result(result_name, rows, args.results, enabled=not args.no_results,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """What finding damaged shards costs: sha256 on first open against HDF5 per-chunk checksums.
 
-Run: python benchmarks/bench_reliability.py [--parts 400] [--dir /tmp]
+Run: python benchmarks/bench_reliability.py [--parts 400] [--dir /tmp] [--results DIR | --no-results]
 
 Writes one shard of ``--parts`` registered-size parts (the template's 5402 vertices,
 float32 features; about 0.26 MB a part), warms the page cache, then times (single
@@ -26,6 +26,7 @@ import time  # noqa: E402
 
 import h5py  # noqa: E402
 import numpy as np  # noqa: E402
+from results import add_options, description_of, figure, write_result  # noqa: E402
 
 from acapkit import shards  # noqa: E402
 from acapkit.geometry.template import N_VERTICES, get_template  # noqa: E402
@@ -62,7 +63,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--parts", type=int, default=400)
     ap.add_argument("--dir", default=tempfile.gettempdir())
+    add_options(ap)
     args = ap.parse_args()
+    rows = []
     rng = np.random.default_rng(0)
     out = tempfile.mkdtemp(prefix="bench_reliability-", dir=args.dir)
     try:
@@ -78,6 +81,8 @@ def main():
         print(f"one shard: {size / 1e6:.1f} MB, {manifest['parts']} parts, {n_shapes} shapes")
         digest = best(lambda: shards.sha256_file(path))
         print(f"sha256 of the file: {digest * 1e3:.0f} ms ({size / digest / 1e9:.2f} GB/s)")
+        rows.append(figure(f"sha256 of a {size / 1e6:.0f} MB shard", size / digest / 1e9, "GB/s", better="higher"))
+        opened = {}
         for verify in (False, True):
 
             def every_shape(verify=verify):
@@ -86,8 +91,16 @@ def main():
                     ds.get(sid)
 
             first = best(lambda verify=verify: shards.open_shards(out, verify=verify).get("s00000"))
+            opened[verify] = first, best(every_shape)
             print(f"verify={verify!s:5}: open + first shape {first * 1e3:6.0f} ms, "
-                  f"open + every shape {best(every_shape) * 1e3:6.0f} ms")  # fmt: skip
+                  f"open + every shape {opened[verify][1] * 1e3:6.0f} ms")  # fmt: skip
+        rows += [
+            figure("open + first shape, verify=True", opened[True][0] * 1e3, "ms", baseline=opened[False][0] * 1e3,
+                   baseline_name="verify=False"),
+            figure("open + every shape, verify=True", opened[True][1] * 1e3, "ms", baseline=opened[False][1] * 1e3,
+                   baseline_name="verify=False"),
+        ]  # fmt: skip
+        rates = {}
         with h5py.File(path, "r") as f:
             features = f["features"][...]
         for fletcher in (False, True):
@@ -103,9 +116,16 @@ def main():
                         ds[i : i + 1]
 
                 seconds = best(parts)
-            print(f"features, fletcher32={fletcher!s:5}: {len(features) / seconds:6.0f} parts/s one at a time")
+            rates[fletcher] = len(features) / seconds
+            print(f"features, fletcher32={fletcher!s:5}: {rates[fletcher]:6.0f} parts/s one at a time")
+        rows.append(figure("feature reads one part at a time, Fletcher-32", rates[True], "parts/s",
+                           baseline=rates[False], baseline_name="no checksum filter", better="higher"))  # fmt: skip
     finally:
         shutil.rmtree(out, ignore_errors=True)
+    path = write_result("reliability", rows, args.results, enabled=not args.no_results,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """What `--repair` (pymeshlab cleaning + isotropic remeshing) does to registration on soups.
 
-Run: python benchmarks/bench_repair.py [--parts cylinder,bent_plank,...]
+Run: python benchmarks/bench_repair.py [--parts cylinder,bent_plank,...] [--seeds 3] [--results DIR | --no-results]
 Each procedural part is turned into a PartNet-like soup: every triangle keeps its own
 three corners, each corner moved by up to 1e-7 of the diagonal (so exact welding finds
 nothing to merge), a third of the triangles wound the other way, and one triangle in ten
@@ -21,6 +21,7 @@ import argparse  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from results import add_options, description_of, figure, write_result  # noqa: E402
 
 from acapkit import registration  # noqa: E402
 from acapkit.datasets import procedural
@@ -56,6 +57,7 @@ def main():
     parser.add_argument("--parts", default=",".join(PARTS))
     parser.add_argument("--seeds", type=int, default=3, help="registration sampling seeds per part and mode")
     parser.add_argument("--edge", type=float, default=2.0, help="remeshing target edge, percent of the diagonal")
+    add_options(parser)
     args = parser.parse_args()
     registration.register(*procedural.cylinder())  # build the template caches once
     print("per part and mode: median over seeds of seconds and Chamfer/Hausdorff (of the diagonal); folds = "
@@ -77,11 +79,25 @@ def main():
             folds = sum(x[3]["inverted_triangles"] for x in runs)
             print(f"{name:14s} {len(s[0]):6d} {'repair' if fix else 'as is':7s} {n:6d} {seconds:6.2f} {repaired:8.2f} "
                   f"{ch:9.2e} {hd:9.2e} {folds:5d}", flush=True)
+    means = {}
     for fix in (False, True):
         sel = [r for r in rows if r[1] == fix]
-        print(f"{'repair' if fix else 'as is'}: mean {np.mean([r[2] for r in sel]):.2f} s/part, Chamfer median "
-              f"{np.median([r[3]['chamfer_mean'] for r in sel]):.2e}, folds total "
-              f"{sum(r[3]['inverted_triangles'] for r in sel)}")
+        means[fix] = (np.mean([r[2] for r in sel]), np.median([r[3]["chamfer_mean"] for r in sel]),
+                      sum(r[3]["inverted_triangles"] for r in sel))  # fmt: skip
+        print(f"{'repair' if fix else 'as is'}: mean {means[fix][0]:.2f} s/part, Chamfer median "
+              f"{means[fix][1]:.2e}, folds total {means[fix][2]}")  # fmt: skip
+    rows = [
+        figure("register after repair, mean", means[True][0], "s/part", baseline=means[False][0],
+               baseline_name="soup as is"),
+        figure("register after repair, Chamfer median", means[True][1], "of diagonal", baseline=means[False][1],
+               baseline_name="soup as is"),
+        figure("register after repair, folds total", means[True][2], "triangles", baseline=means[False][2],
+               baseline_name="soup as is"),
+    ]  # fmt: skip
+    path = write_result("repair", rows, args.results, enabled=not args.no_results,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 if __name__ == "__main__":

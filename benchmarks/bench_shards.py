@@ -1,6 +1,7 @@
 """Shard figures: read throughput against per-part .npy files, bytes per part, float16 error.
 
 Run: python benchmarks/bench_shards.py [--shapes 400] [--parts 8] [--dir /tmp/bench_shards]
+     [--results DIR | --no-results]
 
 Parts are real registrations: the template registered onto the procedural parts of
 `acapkit.datasets.procedural` (a few seconds), encoded as ACAP features. Shapes of `--parts`
@@ -29,6 +30,7 @@ import shutil  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from results import add_options, description_of, figure, write_result  # noqa: E402
 
 from acapkit import registration, shards  # noqa: E402
 from acapkit.datasets import procedural
@@ -107,7 +109,9 @@ def main():
     parser.add_argument("--shapes", type=int, default=400)
     parser.add_argument("--parts", type=int, default=8, help="parts per shape")
     parser.add_argument("--dir", default="/tmp/bench_shards", help="scratch folder (removed at the end)")
+    add_options(parser)
     args = parser.parse_args()
+    rows = []
     shutil.rmtree(args.dir, ignore_errors=True)
     t = get_template()
 
@@ -167,12 +171,18 @@ def main():
             base = baseline["features only" if as_stored else label]
             print(f"  {f'shards {dtype} {comp}, ' + label:44s} {rates[0]:9.0f} {rates[1]:11.0f}   "
                   f"x .npy: random {rates[0] / base[0]:.2f}, sequential {rates[1] / base[1]:.2f}")  # fmt: skip
+            for order, rate, base_rate in zip(("random", "sequential"), rates, base):
+                rows.append(figure(f"read, shards {dtype} {comp}, {label}, {order}", rate, "parts/s",
+                                   baseline=base_rate, baseline_name=".npy per part", better="higher"))  # fmt: skip
         ds.close()
 
     print("== bytes per part on disk (features + vertices + the rest)")
     for key, size in sizes.items():
         name = ".npy files" if key == "npy" else f"shards {key[0]} {key[1]}"
         print(f"  {name:22s} {size / n_parts:9.0f} B   ({size / sizes['npy']:.2f} of .npy)")
+        if key != "npy":
+            rows.append(figure(f"bytes per part, {name}", size / n_parts, "B", baseline=sizes["npy"] / n_parts,
+                               baseline_name=".npy files"))  # fmt: skip
 
     print("== float16 features: decode error over the part diagonal")
     f32 = np.array([p[2] for p in pool]).astype(np.float32)
@@ -189,7 +199,13 @@ def main():
         print(f"  {name:16s} {a:11.2e} {b:18.2e} {c:21.2e}")
     print(f"  float16 error: median {np.median(err16):.2e}, max {err16.max():.2e}; registration chamfer "
           f"median {np.median(chamfer):.2e}")  # fmt: skip
+    rows.append(figure("float16 features: decode error, max over parts", err16.max(), "of diagonal",
+                       baseline=np.median(chamfer), baseline_name="registration Chamfer, median"))  # fmt: skip
     shutil.rmtree(args.dir, ignore_errors=True)
+    path = write_result("shards", rows, args.results, enabled=not args.no_results,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 if __name__ == "__main__":

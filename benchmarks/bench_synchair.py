@@ -1,12 +1,13 @@
 """SynChair figures: generating the full 10,800 shapes, or preprocessing a subset of them.
 
 Run: python benchmarks/bench_synchair.py [--workers 2] [--variations 200] [--dir /tmp] [--keep]
+     [--results DIR | --no-results]   (writes benchmarks/results/synchair.json)
 Prints wall time, shapes/s, unique meshes, part files, bytes on disk (hard links counted
 once) and where the time goes (one geometry's meshes built, formatted and written,
 serially), then deletes the folder unless --keep. Target: <= 3 min on 2 cores.
 
 Run: python benchmarks/bench_synchair.py --preprocess [--structures 0-5] [--variations 4]
-     [--remesh] [--workers 2]
+     [--remesh] [--workers 2]   (writes synchair-preprocess.json, or synchair-preprocess-remesh.json)
 Generates the subset, runs `acapkit preprocess` on it and prints shapes/min, the seconds
 of every stage summed over the workers with their shares (the goal: registration >= 90%
 where parts need registering, i.e. with --remesh) and the time projected from the
@@ -28,6 +29,8 @@ import argparse  # noqa: E402
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+
+from results import add_options, description_of, figure, write_result  # noqa: E402
 
 from acapkit.datasets import synchair  # noqa: E402
 
@@ -98,6 +101,21 @@ def bench_preprocess(args, out):
           f"and {1e3 * serial:.0f} ms of shard writing per shape: "
           f"{_hours(FULL_SHAPES * (parallel / args.workers + serial))} on {args.workers} cores, "
           f"{_hours(FULL_SHAPES * (parallel / 64 + serial))} on 64 cores")  # fmt: skip
+    register = stages.get("register", 0.0)
+    rows = [
+        figure(f"preprocess, {args.workers} workers", 60 * n / wall, "shapes/min", better="higher"),
+        figure("registration share of stage seconds", 100 * register / total, "%",
+               target=90.0 if args.remesh else None, better="higher"),
+        figure(f"projected for the full SynChair ({FULL_SHAPES} shapes), {args.workers} cores",
+               FULL_SHAPES * (parallel / args.workers + serial) / 3600, "h"),
+        figure(f"projected for the full SynChair ({FULL_SHAPES} shapes), 64 cores",
+               FULL_SHAPES * (parallel / 64 + serial) / 3600, "h"),
+    ]  # fmt: skip
+    name = "synchair-preprocess-remesh" if args.remesh else "synchair-preprocess"
+    path = write_result(name, rows, args.results, enabled=not args.no_results,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 def _warm_up():
@@ -126,6 +144,7 @@ def main():
     parser.add_argument("--preprocess", action="store_true", help="preprocess a subset instead")
     parser.add_argument("--structures", default=None, help="with --preprocess: e.g. 0-5 (default: all 54)")
     parser.add_argument("--remesh", action="store_true", help="with --preprocess: parts that need registering")
+    add_options(parser)
     args = parser.parse_args()
     if args.variations is None:
         args.variations = 4 if args.preprocess else synchair.N_VARIATIONS
@@ -157,6 +176,18 @@ def main():
         print(f"  train / test     {summary['train']} / {summary['test']}")
         print(f"one geometry, serial ({n} meshes): build {build * 1e3:.0f} ms, OBJ text {fmt * 1e3:.0f} ms, "
               f"write {write * 1e3:.0f} ms")  # fmt: skip
+        shapes = summary["shapes"]
+        # the 180 s target is for the full 10,800 shapes; a subset is held to its share of it
+        rows = [
+            figure(f"generate {shapes} shapes, {args.workers} workers", wall, "s",
+                   target=180.0 * shapes / FULL_SHAPES),
+            figure("generate", shapes / wall, "shapes/s", better="higher"),
+            figure("bytes on disk per shape (hard links once)", size / shapes / 1e3, "kB"),
+        ]  # fmt: skip
+        path = write_result("synchair", rows, args.results, enabled=not args.no_results,
+                            description=description_of(__doc__))  # fmt: skip
+        if path:
+            print(f"results: {path}")
     finally:
         if args.keep:
             print(f"kept {out}")

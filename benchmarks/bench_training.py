@@ -1,6 +1,6 @@
 """Training throughput: the batched, level-by-level path against the per-shape reference.
 
-    python benchmarks/bench_training.py [--shards SHARDS] [--batch-size 16] [--steps 5]
+    python benchmarks/bench_training.py [--shards SHARDS] [--batch-size 16] [--steps 5] [--results DIR | --no-results]
 
 Measures optimiser steps (forward, backward, Adam) on the train split at the default
 network size: shapes/s of the batched path with and without the cycle, of the per-shape
@@ -26,6 +26,7 @@ import tempfile
 import time
 
 import torch
+from results import add_options, description_of, figure, write_result
 from torch.utils.flop_counter import FlopCounterMode
 
 from acapkit.datasets import synchair
@@ -68,6 +69,7 @@ def main():
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--reference-steps", type=int, default=2)
+    add_options(ap)
     args = ap.parse_args()
     shards = args.shards or build_shards(tempfile.mkdtemp(prefix="bench_training_"))
     data = TreeDataset(shards)
@@ -152,6 +154,22 @@ def main():
     print(f"{'batched, no cycle, no vertex loss':<34}{settings[-1]:>16}{t:>8.2f}{B / t:>10.1f}")
     print(f"{'per shape (reference), no cycle':<34}{settings[-1]:>16}{t_ref:>8.2f}{B / t_ref:>10.1f}")
     print(f"batched vs per shape, both without cycle and vertex loss: {t_ref / t_plain_novertex:.1f}x faster")
+    figures = [figure("batched step, no cycle, no vertex loss", B / t_plain_novertex, "shapes/s", baseline=B / t_ref,
+                      baseline_name="per shape (reference)", better="higher")]  # fmt: skip
+    for cycle in (True, False):
+        t = [rows[name, cycle][0] for name in settings]
+        which = f"batched step, cycle {'on' if cycle else 'off'}"
+        figures.append(figure(f"{which}, {settings[2]} (the default)", B / t[2], "shapes/s", baseline=B / t[0],
+                              baseline_name=settings[0], better="higher"))  # fmt: skip
+        if low:
+            figures.append(figure(f"{which}, bfloat16", B / t[3], "shapes/s", baseline=B / t[2],
+                                  baseline_name="float32", better="higher"))  # fmt: skip
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    figures.append(figure("peak memory (process RSS)", peak, "GB"))
+    path = write_result("training", figures, args.results, enabled=not args.no_results, gpu=False,
+                        description=description_of(__doc__))  # fmt: skip
+    if path:
+        print(f"results: {path}")
 
 
 def gemm_rate(rows, layer, repeats=5, dtype=torch.float32):
