@@ -70,7 +70,7 @@ def table_rows(results):
                 f["name"],
                 _quantity(f["value"], f["unit"]),
                 "" if base is None else f"{_quantity(base['value'], f['unit'])} ({base['name']})",
-                "" if f.get("ratio") is None else f"{f['ratio']:.2f}",
+                "" if f.get("ratio") is None else f"{f['ratio']:.3g}",
                 _target(f),
                 {True: "yes", False: "**no**", None: ""}[f.get("met")],
                 where,

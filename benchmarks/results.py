@@ -3,7 +3,8 @@
 A script collects rows with :func:`figure`, then :func:`write_result` writes
 ``<directory>/<name>.json``: the command line, the machine (CPU, cores, memory, OS, Python
 and library versions, the load average when this module was imported and when the file
-is written, whether a GPU was used), the date (UTC), the git commit, and the rows.
+is written, whether a GPU was used), the date (UTC), the git commit when the script
+started (``dirty``: with uncommitted changes to tracked files), and the rows.
 ``benchmarks/make_table.py`` builds ``docs/benchmarks.md`` from these files.
 
 A row's ``ratio`` is oriented so that above 1 means better than the baseline: baseline /
@@ -25,9 +26,6 @@ RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 #: Libraries whose versions are recorded (read from the installed metadata, not imported).
 LIBRARIES = ("numpy", "scipy", "torch", "h5py", "trimesh", "libigl")
-
-# the scripts import this module first thing, so this is the load when the benchmark started
-_LOAD_AT_START = os.getloadavg()
 
 
 def add_options(parser):
@@ -112,7 +110,7 @@ def write_result(name, figures, directory=RESULTS_DIR, *, enabled=True, gpu=Fals
         "command": shlex.join(["python", *sys.argv]),
         "argv": list(sys.argv),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "commit": git_commit(),
+        "commit": _COMMIT_AT_START,
         "machine": machine(gpu),
         "figures": figures,
     }
@@ -155,6 +153,11 @@ def git_commit():
     except (OSError, subprocess.CalledProcessError):
         return None
     return {"sha": sha.stdout.strip(), "dirty": bool(status.stdout.strip())}
+
+
+# the scripts import this module first thing: the load and the checkout when the benchmark started
+_LOAD_AT_START = os.getloadavg()
+_COMMIT_AT_START = git_commit()
 
 
 def _cpu_model():

@@ -52,7 +52,7 @@ def test_table_rows_from_two_results(tmp_path):
     assert [r["name"] for r in loaded] == ["geometry", "synchair"]
     rows = make_table.table_rows(loaded)
     assert rows == [
-        ["geometry", "encode one part", "9 ms", "900 ms (per-vertex loop)", "100.00", "<= 20 ms", "yes",
+        ["geometry", "encode one part", "9 ms", "900 ms (per-vertex loop)", "100", "<= 20 ms", "yes",
          "M1, load 1.0-2.5", "2026-12-25"],
         ["synchair", "registration share", "80 %", "", "", ">= 90 %", "**no**", "M2, load 1.0-2.5", "2026-12-24"],
     ]  # fmt: skip
@@ -74,7 +74,7 @@ def test_write_result_is_read_by_the_table(tmp_path, monkeypatch):
     assert len(written["machine"]["load_average_start"]) == 3 and "numpy" in written["machine"]["libraries"]
     assert written["date"].endswith("+00:00")
     (row,) = make_table.table_rows(make_table.load_results(tmp_path / "out"))
-    assert row[:6] == ["demo", "demo", "1.5 s", "3 s (naive)", "2.00", ""]
+    assert row[:6] == ["demo", "demo", "1.5 s", "3 s (naive)", "2", ""]
 
 
 def test_description_is_the_first_paragraph():
