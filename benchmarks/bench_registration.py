@@ -92,7 +92,7 @@ def cad_table(parts, versions, rows):
                          figure(f"{name}: inverted triangles", r["inverted_triangles"], "", target=0)]  # fmt: skip
 
 
-def crease_table(rows):
+def crease_table(figures):
     """The ACAP round trip of the template's x = -0.25 face alone (a 31 x 31 grid sheet,
     spacing h = 1/60) folded 90 degrees about a line across it: sharp on a vertex row,
     halfway between two rows (one edge cuts the corner off), rounded with radius r, or
@@ -138,7 +138,7 @@ def crease_table(rows):
         decoded = acap.decode(acap.encode(sheet.vertices, faces, p), reference=sheet, center=p.mean(axis=0))
         e = np.linalg.norm(decoded - p, axis=1) / np.linalg.norm(np.ptp(p, axis=0))
         print(f"{name:28s} {crease:12.2f} h {e.mean():8.1e} {e.max():8.1e}")
-        rows.append(figure(f"crease round trip max, {name}", e.max(), "of diagonal"))
+        figures.append(figure(f"crease round trip max, {name}", e.max(), "of diagonal"))
 
 
 def main():

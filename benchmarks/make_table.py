@@ -21,7 +21,8 @@ edit by hand. Each figure is from the latest run of its benchmark, beside the ba
 is compared with. *ratio* is oriented so that above 1 is better than the baseline (baseline
 / value for times, value / baseline for rates); *met* says whether the target is reached.
 Timings on a shared machine are noisy: the load average at the start and end of each run
-is given beside its machine.
+is given beside its machine. The hand-written log of earlier runs that this page replaced
+(training, overfit, registration and preprocessing figures among them) is in its git history.
 """
 
 
