@@ -34,7 +34,7 @@ def load_results(folder):
     results : list of dict
         The parsed ``<name>.json`` files (see ``benchmarks/results.py``).
     """
-    return [json.loads(p.read_text()) for p in sorted(Path(folder).glob("*.json"))]
+    return sorted((json.loads(p.read_text()) for p in Path(folder).glob("*.json")), key=lambda r: r["name"])
 
 
 def machine_key(m):
@@ -95,11 +95,20 @@ def render(results):
     lines += ["", "## Results", "", _table_line(columns), _table_line(["---"] * len(columns))]
     lines += [_table_line(row) for row in table_rows(results)]
     lines += ["", "## What each measures", ""]
+    by_description = {}  # the modes of one script share its description
     for r in results:
-        commit = r.get("commit") or {}
-        at = f" (commit {commit['sha'][:8]}{', uncommitted changes' if commit.get('dirty') else ''})" if commit else ""
-        lines.append(f"- **{r['name']}**{at}: {r.get('description') or ''}")
+        by_description.setdefault(r.get("description") or "", []).append(r)
+    for description, group in by_description.items():
+        names = ", ".join(f"{r['name']} ({_commit(r)})" for r in group)
+        lines.append(f"- **{names}**: {description}")
     return "\n".join(lines) + "\n"
+
+
+def _commit(result):
+    commit = result.get("commit")
+    if not commit:
+        return "no git commit"
+    return f"commit {commit['sha'][:8]}{', uncommitted changes' if commit.get('dirty') else ''}"
 
 
 def _describe_machine(m):
