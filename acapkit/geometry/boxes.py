@@ -2,7 +2,7 @@
 
 A box maps the unit cube ``u in [-0.5, 0.5]^3`` to ``center + R @ diag(size) @ u`` where
 the columns of ``R`` are ``xdir, ydir, zdir`` (right-handed) and ``size`` holds full edge
-lengths. Forms (see DESIGN.md):
+lengths. Forms (see docs/design.md):
 
 - StructureNet's 12 numbers: ``center(3), size(3), xdir(3), ydir(3)``;
 - 10 numbers: ``center(3), size(3), quaternion (w, x, y, z)`` with ``w >= 0``;

@@ -7,7 +7,7 @@ A shape is a tree of semantic parts. Each :class:`PartNode` has a level label
 children, the relations among those children (:class:`Edge`, listed on the parent), and,
 on leaves read from PartNet, the leaf's geometry.
 
-StructureNet JSON (DESIGN.md) is read and written exactly: keys are kept in their order,
+StructureNet JSON (docs/design.md) is read and written exactly: keys are kept in their order,
 keys the model does not interpret are carried through, and boxes and edge parameters are
 written as read, so a file written back from a read tree equals the original as JSON data.
 
@@ -26,7 +26,7 @@ from acapkit.geometry.boxes import UNIT_CORNERS, Box, fit_obb, hull_points
 from acapkit.io.atomic import read_json, write_atomic
 from acapkit.parts.semantics import Semantics, guess_category, load_semantics
 
-#: Relation types and their parameter counts (DESIGN.md): ROT_SYM pivot(3), axis(3),
+#: Relation types and their parameter counts (docs/design.md): ROT_SYM pivot(3), axis(3),
 #: angle; TRANS_SYM offset(3); REF_SYM point(3), plane normal(3).
 EDGE_TYPES = {"ADJ": 0, "ROT_SYM": 7, "TRANS_SYM": 3, "REF_SYM": 6}
 
