@@ -33,11 +33,19 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
-from scipy.optimize import linear_sum_assignment
 from torch import nn
 from torch.nn import functional as F
 
 from dsgnet.data import EDGE_TYPES
+from dsgnet.losses import (
+    level_edges,
+    level_losses,
+    masked_labels,
+    match_children,
+    matching_cost,
+    pick_slots,
+    sibling_pairs,
+)
 from dsgnet.nn import (
     BoxHead,
     ChildDecoder,
@@ -237,10 +245,10 @@ class DSGNet(nn.Module):
             if d + 1 < batch.depth:
                 clo, chi = batch.levels[d + 1]
                 parent = batch.parent[clo:chi] - lo
-                level_edges = _level_edges(edges, clo, chi)
+                relations = level_edges(edges, clo, chi)
                 inner = torch.nonzero(~batch.leaf[lo:hi])[:, 0]
-                s_in = self.struct_encoder(s_next, parent, hi - lo, level_edges, extra=codes[lo:hi])
-                g_in = self.geom_encoder(g_next, parent, hi - lo, level_edges)
+                s_in = self.struct_encoder(s_next, parent, hi - lo, relations, extra=codes[lo:hi])
+                g_in = self.geom_encoder(g_next, parent, hi - lo, relations)
                 s = s.index_put((inner,), s_in[inner])
                 g = g.index_put((inner,), g_in[inner])
             s_next, g_next = s, g
@@ -287,12 +295,12 @@ class DSGNet(nn.Module):
             slot = match_children(cost, cpos)
             if self.config.slot_prior and self.training:
                 self.count_slots(batch.label[parent_rows][cpos], batch.label[child], slot)
-            level = _level_losses(self, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi)
-            leaf_inputs.append(level.pop("leaf_inputs"))
+            level = level_losses(self, batch, sd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi)
+            leaf_inputs.append(_leaf_inputs(batch, gd, sd, child, cpos, slot))  # decoded once per batch, below
             for name, (values, shapes) in level.items():
                 add(name, values, shapes)
             trace.append({"inner": inner, "cpos": cpos, "slot": slot, "sd": sd, "clo": clo, "chi": chi})
-            fs, fg = _pick(sd["children"], cpos, slot), _pick(gd["children"], cpos, slot)
+            fs, fg = pick_slots(sd["children"], cpos, slot), pick_slots(gd["children"], cpos, slot)
         # every leaf's geometry in one Dec_PG call, in part order: it lines up with the batch's features
         a, c = self.decode_leaf_geometry(*_in_part_order(leaf_inputs), output="coarse")
         shapes = batch.shape[_part_nodes(batch)]
@@ -338,7 +346,7 @@ class DSGNet(nn.Module):
         context = None
         if self.config.slot_labels:
             allowed = self.allowed[parent_labels][:, None]  # (n, 1, n_labels)
-            labels = torch.softmax(_masked_labels(sd["labels"], allowed), dim=-1)
+            labels = torch.softmax(masked_labels(sd["labels"], allowed), dim=-1)
             context = torch.cat([torch.sigmoid(sd["exists"])[..., None], labels], dim=-1).detach()
         return self.geom_decoder(fg, edges=sd["edge_list"], context=context)
 
@@ -389,7 +397,7 @@ class DSGNet(nn.Module):
             sd = self.struct_decoder(fs, use_edges=self.config.edges)
             gd = self.decode_geometry_slots(fg, sd, torch.tensor([label], device=fg.device))
             alive = torch.nonzero(sd["exists"][0] > 0)[:, 0].tolist()
-            labels = _masked_labels(sd["labels"][0], self.allowed[label]).argmax(-1)
+            labels = masked_labels(sd["labels"][0], self.allowed[label]).argmax(-1)
             for k in alive:
                 if len(parts) >= max_parts:  # the remaining slots are dropped
                     break
@@ -462,7 +470,7 @@ class DSGNet(nn.Module):
             gd = self.decode_geometry_slots(fg[tr["inner"]], sd, batch.label[lo + tr["inner"]])
             child = torch.arange(tr["clo"], tr["chi"], device=cpos.device)
             leaf_inputs.append(_leaf_inputs(batch, gd, sd, child, cpos, slot))
-            fg = _pick(gd["children"], cpos, slot)
+            fg = pick_slots(gd["children"], cpos, slot)
         return self.decode_leaf_geometry(*_in_part_order(leaf_inputs), output="pooled")
 
     def traced_structure(self, batch, trace):
@@ -478,10 +486,10 @@ class DSGNet(nn.Module):
             sd, cpos, slot, clo, chi = tr["sd"], tr["cpos"], tr["slot"], tr["clo"], tr["chi"]
             child = torch.arange(clo, chi, device=cpos.device)
             parent_label = batch.label[batch.parent[child]]
-            logits = _masked_labels(_pick(sd["labels"], cpos, slot), self.allowed[parent_label])
+            logits = masked_labels(pick_slots(sd["labels"], cpos, slot), self.allowed[parent_label])
             inst = F.one_hot(batch.instance[child].clamp(max=K - 1), K).to(logits.dtype)
             codes.append(torch.cat([torch.softmax(logits, dim=-1), inst], dim=-1))
-            ii, jj = _sibling_pairs(cpos, batch.rank[child])
+            ii, jj = sibling_pairs(cpos, batch.rank[child])
             on = sd["edges"][cpos[ii], slot[ii], slot[jj]].detach() > 0  # (pairs, T)
             k, t = torch.nonzero(on, as_tuple=True)
             edges.append(torch.stack([child[ii[k]], child[jj[k]], t], dim=1))
@@ -582,130 +590,11 @@ def scale_grad(x, scale):
     return x.detach() if scale == 0.0 else x * scale + x.detach() * (1.0 - scale)
 
 
-def _pick(x, parent, slot):
-    """``x[parent, slot]`` for ``(n, K, ...)`` slot tensors, as one ``index_select``.
-
-    (Advanced indexing backpropagates through an accumulating ``index_put``, which
-    deterministic mode serialises; ``index_select`` backpropagates through ``index_add``.)
-    """
-    return x.flatten(0, 1).index_select(0, parent * x.shape[1] + slot)
-
-
-def _level_edges(edges, clo, chi):
-    """The relations among rows ``clo:chi``, re-indexed from 0."""
-    sel = (edges[:, 0] >= clo) & (edges[:, 0] < chi)
-    e = edges[sel].clone()
-    e[:, :2] -= clo
-    return e
-
-
-def _masked_labels(logits, allowed):
-    return logits.masked_fill(~allowed, -1e4)
-
-
-def _sibling_pairs(cpos, crank):
-    """Index pairs ``(i, j)`` of children of one parent with ``rank_i < rank_j``."""
-    same = (cpos[:, None] == cpos[None, :]) & (crank[:, None] < crank[None, :])
-    ii, jj = torch.nonzero(same, as_tuple=True)
-    return ii, jj
-
-
-def matching_cost(model, sd, pts, gt_points, labels, parent_labels, cpos):
-    """What assigning each ground-truth child to each slot of its parent costs: ``(nc, K)``.
-
-    The box Chamfer (``pts`` ``(n, K, 26, 3)`` decoded, ``gt_points`` ``(nc, 26, 3)``
-    true), plus ``config.match_scores`` times the slot's own verdict on being that child:
-    ``-log sigmoid(exists)`` and the cross-entropy of the child's label (``labels``
-    ``(nc,)``, among those allowed under ``parent_labels`` ``(n,)``), as DETR matches.
-    On boxes alone the slot a child got changed from shape to shape (the seat, in every
-    chair, went to one of 4 slots), so the code had to say which slot each shape uses;
-    with the scores a slot that already claims the child keeps it (docs/dsgnet.md,
-    "Slot matching").
-    """
-    cost = point_chamfer(pts[cpos].detach(), gt_points[:, None])
-    w = model.config.match_scores
-    if w:
-        exists = sd["exists"].detach()[cpos]  # (nc, K)
-        logits = _masked_labels(sd["labels"].detach()[cpos], model.allowed[parent_labels][cpos][:, None])
-        label_nll = F.cross_entropy(logits.transpose(1, 2), labels[:, None].expand_as(exists), reduction="none")
-        cost = cost + w * (F.softplus(-exists) + label_nll)
-    if model.config.slot_prior:
-        counts = model.slot_counts[parent_labels[cpos], labels]  # (nc, K)
-        cost = cost - model.config.slot_prior * torch.log(counts / counts.sum(-1, keepdim=True))
-    return cost
-
-
-def match_children(cost, cpos):
-    """Hungarian assignment of each ground-truth child to a slot of its parent.
-
-    Parameters
-    ----------
-    cost : (nc, K) float   each child's box Chamfer to each slot of its parent
-    cpos : (nc,) long      the child's parent (position among the level's parents)
-
-    Returns
-    -------
-    (nc,) long: the slot matched to each child.
-    """
-    cost_np = cost.detach().cpu().double().numpy()
-    pos = cpos.cpu().numpy()
-    slot = np.empty(len(pos), dtype=np.int64)
-    order = np.argsort(pos, kind="stable")
-    bounds = np.flatnonzero(np.diff(pos[order])) + 1
-    for group in np.split(order, bounds):
-        if len(group):
-            rows, cols = linear_sum_assignment(cost_np[group])
-            slot[group[rows]] = cols
-    return torch.as_tensor(slot, device=cost.device)
-
-
-def _level_losses(model, batch, sd, gd, pts, gt_points, child, cpos, crank, slot, parent_rows, clo, chi):
-    """The loss terms of one level: name -> (values, shape index of each value), and
-    ``leaf_inputs``, the level's leaves for Dec_PG."""
-    out = {}
-    n, K = sd["exists"].shape
-    shapes_c = batch.shape[child]
-    target = torch.zeros_like(sd["exists"])
-    target[cpos, slot] = 1.0
-    out["exists"] = (F.binary_cross_entropy_with_logits(sd["exists"], target, reduction="none").sum(1),
-                     batch.shape[parent_rows])  # fmt: skip
-    logits = _masked_labels(_pick(sd["labels"], cpos, slot), model.allowed[batch.label[parent_rows][cpos]])
-    out["label"] = (F.cross_entropy(logits, batch.label[child], reduction="none"), shapes_c)
-    leaf = batch.leaf[child].to(logits.dtype)
-    out["leaf"] = (F.binary_cross_entropy_with_logits(_pick(sd["leaf"], cpos, slot), leaf, reduction="none"), shapes_c)
-    own = _pick(pts, cpos, slot)  # (nc, 26, 3) the matched boxes
-    out["box"] = (point_chamfer(own, gt_points[child]), shapes_c)
-    if model.config.edges:
-        e = _level_edges(batch.edges, clo, chi)
-        maps, known = batch.sym_maps, batch.sym_known
-        sel = (batch.edges[:, 0] >= clo) & (batch.edges[:, 0] < chi)
-        maps, known = maps[sel], known[sel]
-        T = sd["edges"].shape[-1]
-        gt = torch.zeros(n, K, K, T, dtype=own.dtype, device=own.device)
-        a, b, t = e[:, 0], e[:, 1], e[:, 2]
-        gt[cpos[a], crank[a], crank[b], t] = 1.0
-        gt[cpos[a], crank[b], crank[a], t] = 1.0
-        ii, jj = _sibling_pairs(cpos, crank)
-        pred = sd["edges"][cpos[ii], slot[ii], slot[jj]]
-        out["edges"] = (F.binary_cross_entropy_with_logits(pred, gt[cpos[ii], crank[ii], crank[jj]],
-                                                           reduction="none").sum(-1), shapes_c[ii])  # fmt: skip
-        sym = known & (t > 0)
-        if sym.any():
-            pa = own[a[sym]] @ maps[sym][:, :, :3].transpose(1, 2) + maps[sym][:, None, :, 3]
-            out["sym"] = (point_chamfer(pa, own[b[sym]]), shapes_c[a[sym]])
-        adj = t == 0
-        if adj.any():
-            d2 = (own[a[adj]][:, :, None] - own[b[adj]][:, None]).pow(2).sum(-1)
-            out["adj"] = (d2.flatten(1).min(dim=1).values, shapes_c[a[adj]])
-    out["leaf_inputs"] = _leaf_inputs(batch, gd, sd, child, cpos, slot)  # decoded once per batch, in decode()
-    return out
-
-
 def _leaf_inputs(batch, gd, sd, child, cpos, slot):
     """The level's leaves for Dec_PG: geometry and structure features ``(l, feat)``, part rows ``(l,)``."""
     leaves = torch.nonzero(batch.leaf[child])[:, 0]
-    g = _pick(gd["children"], cpos[leaves], slot[leaves])
-    return g, _pick(sd["children"], cpos[leaves], slot[leaves]), batch.part[child[leaves]]
+    g = pick_slots(gd["children"], cpos[leaves], slot[leaves])
+    return g, pick_slots(sd["children"], cpos[leaves], slot[leaves]), batch.part[child[leaves]]
 
 
 def _in_part_order(leaf_inputs):

@@ -13,7 +13,8 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from dsgnet.model import RECON_TERMS, _masked_labels, match_children, matching_cost, scale_grad
+from dsgnet.losses import masked_labels, match_children, matching_cost
+from dsgnet.model import RECON_TERMS, scale_grad
 from dsgnet.nn import act, box_points, kl_divergence, point_chamfer
 
 
@@ -90,7 +91,7 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
         terms["exists"] = terms["exists"] + F.binary_cross_entropy_with_logits(sd["exists"][0], target, reduction="sum")
         allowed = model.allowed[shape.label[i]]
         for k, node in enumerate(kids):
-            logits = _masked_labels(sd["labels"][0, slot[k]], allowed)
+            logits = masked_labels(sd["labels"][0, slot[k]], allowed)
             terms["label"] = terms["label"] + F.cross_entropy(logits[None], shape.label[node : node + 1])
             leaf = torch.tensor(float(item.leaf[node]), dtype=logits.dtype)
             terms["leaf"] = terms["leaf"] + F.binary_cross_entropy_with_logits(sd["leaf"][0, slot[k]], leaf)

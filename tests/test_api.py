@@ -40,9 +40,9 @@ RANKS = {
     "acapkit.api": 6, "acapkit.demo": 6, "acapkit.cli": 7, "acapkit": 8, "acapkit.__main__": 9,
     "pipelines.cache": 10, "pipelines.executors": 10, "pipelines.stages": 11, "pipelines.preprocess": 12,
     "pipelines.quickstart": 13, "pipelines.cli": 14, "pipelines": 15, "pipelines.__main__": 15,
-    "dsgnet.nn": 20, "dsgnet.data": 20, "dsgnet.model": 21, "dsgnet.recursive": 22, "dsgnet.train": 22,
-    "dsgnet.runs": 23, "dsgnet.apps": 24, "dsgnet.evaluate": 25, "dsgnet.api": 25, "dsgnet.demo": 26,
-    "dsgnet.cli": 27, "dsgnet": 28, "dsgnet.__main__": 29,
+    "dsgnet.nn": 20, "dsgnet.data": 20, "dsgnet.losses": 21, "dsgnet.model": 22, "dsgnet.recursive": 23,
+    "dsgnet.train": 23, "dsgnet.runs": 24, "dsgnet.apps": 25, "dsgnet.evaluate": 26, "dsgnet.api": 26,
+    "dsgnet.demo": 27, "dsgnet.cli": 28, "dsgnet": 29, "dsgnet.__main__": 30,
 }
 
 

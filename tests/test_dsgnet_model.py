@@ -10,7 +10,8 @@ from acapkit.errors import InputError
 from acapkit.shards import open_shards
 from dsgnet import recursive as reference
 from dsgnet.data import TreeDataset, collate, shape_item
-from dsgnet.model import PART_TERMS, Config, DSGNet, _pair_parts, match_children, matching_cost
+from dsgnet.losses import match_children, matching_cost
+from dsgnet.model import PART_TERMS, Config, DSGNet, _pair_parts
 from dsgnet.nn import (
     LatentNorm,
     MeshConv,
