@@ -6,6 +6,7 @@ reconstructed, generated, mixed (structure of one, geometry of another) and
 interpolated, with pictures.
 """
 
+import logging
 import os
 
 from dsgnet.apps import execute, plan_generate, plan_interpolate, plan_mix, plan_reconstruct
@@ -14,20 +15,28 @@ from dsgnet.runs import load_run
 from dsgnet.train.trainer import Options, Run
 from pipelines.quickstart import run_quickstart
 
+logger = logging.getLogger(__name__)
 
-def run_demo(out_dir, steps=240, workers=2, log=print):
+
+def run_demo(out_dir, steps=240, workers=2, log=None, deterministic=False, retain_freed_memory=False):
     """Run the chain into ``out_dir``; returns the paths of the pictures (a dict).
+
+    ``log``: one line of text per stage (None: this module's logger, at INFO);
+    ``deterministic``, ``retain_freed_memory``: the training run's process-wide settings
+    (:class:`~dsgnet.train.trainer.Options`).
 
     The run learns the demo's training shapes, with the cycle for its last third (it
     doubles the cost of a step, and it is what teaches a geometry code to decode along
     another shape's structure): reconstructions and the mix use training shapes, so they
     show what the model learned, not how it generalises from a handful of shapes.
     """
+    log = logger.info if log is None else log
     made = run_quickstart(out_dir, workers=workers, log=log)
     shard_dir = os.path.join(out_dir, "shards")
     run_dir = os.path.join(out_dir, "run")
     options = Options(steps=steps, batch_size=16, eval_every=max(1, steps // 4), checkpoint_every=steps, split="train",
-                      cycle_after=2 * steps // 3)  # fmt: skip
+                      cycle_after=2 * steps // 3, deterministic=deterministic,
+                      retain_freed_memory=retain_freed_memory)  # fmt: skip
     run = Run(shard_dir, run_dir, options, Config(), resume=True, log=lambda *_: None)
     records = run.train()
     ev = [r for r in records if "eval_vertex_rms" in r]

@@ -5,6 +5,7 @@ shape decoded back from its shards, with pictures. ``dsgnet.demo`` continues it 
 training and generated shapes (torch lives above this layer).
 """
 
+import logging
 import os
 
 from acapkit import render, shards
@@ -20,9 +21,15 @@ from pipelines.stages import Params
 STRUCTURES = (0, 21, 45)
 VARIATIONS = 2
 
+logger = logging.getLogger(__name__)
 
-def run_quickstart(out_dir, workers=2, log=print):
-    """Run the chain into ``out_dir`` and return what it made (a dict of paths and figures)."""
+
+def run_quickstart(out_dir, workers=2, log=None):
+    """Run the chain into ``out_dir`` and return what it made (a dict of paths and figures).
+
+    ``log``: one line of text per stage (None: this module's logger, at INFO).
+    """
+    log = logger.info if log is None else log
     os.makedirs(out_dir, exist_ok=True)
     part = run_demo(os.path.join(out_dir, "part"))
     log(f"geometry core: demo part encoded and decoded, max error {part['decode_error_over_diagonal']['max']:.1e}"

@@ -1,4 +1,5 @@
 import json
+import logging
 import os
 import socket
 
@@ -14,7 +15,9 @@ from dsgnet.model import Config
 from dsgnet.runs import load_run
 from dsgnet.train.trainer import Options, Run, batch_indices, read_metrics
 
-FAST = dict(batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8, cycle_after=1)
+#: The process-wide settings every Run made before they were options: the runs below compare bits
+PROCESS = dict(deterministic=True, retain_freed_memory=True)
+FAST = dict(batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8, cycle_after=1, **PROCESS)
 
 
 def small(**switches):
@@ -97,7 +100,7 @@ def test_inputs_made_ahead_in_a_thread_train_as_made_in_the_step(synchair_shards
 
 
 def test_loss_falls_on_a_tiny_set(synchair_shards, tmp_path):
-    options = Options(steps=15, lr=3e-3, batch_size=2, eval_every=0, checkpoint_every=15, vertex_parts=4)
+    options = Options(steps=15, lr=3e-3, batch_size=2, eval_every=0, checkpoint_every=15, vertex_parts=4, **PROCESS)
     run = Run(synchair_shards, tmp_path / "r", options, small(cycle=False), log=lambda *_: None)
     batch = collate([run.data[i] for i in range(len(run.data))])
     with torch.no_grad():
@@ -124,7 +127,7 @@ def test_each_structure_decodes_to_its_own_tree(synchair_shards, tmp_path):
     from dsgnet.evaluate import evaluate_reconstruction
     from dsgnet.runs import load_run
 
-    options = Options(steps=120, batch_size=4, eval_every=0, checkpoint_every=120, split=None)
+    options = Options(steps=120, batch_size=4, eval_every=0, checkpoint_every=120, split=None, **PROCESS)
     config = Config(feat=64, hidden=64, latent=32, part_hidden=64, part_channels=(8, 4), cycle=False)
     Run(synchair_shards, tmp_path / "r", options, config, log=lambda *_: None).train()
     result = evaluate_reconstruction(load_run(tmp_path / "r"), split="all", with_emd=False, workers=1)
@@ -162,7 +165,7 @@ def _worker(rank, world, port, shards, out, result, config, steps=3):
     torch.set_num_threads(1)
     try:
         options = Options(steps=steps, batch_size=4, eval_every=0, checkpoint_every=steps, vertex_parts=1000,
-                          precision=EXACT)
+                          precision=EXACT, **PROCESS)
         run = Run(shards, out, options, config, log=lambda *_: None)
         run.train()
         counts = run.model.slot_counts.numpy().copy() if config.slot_prior else None
@@ -189,7 +192,9 @@ def test_two_gloo_processes_train_like_one(synchair_shards, tmp_path):
     """Each process takes half of every batch; averaged gradients give the single-process run."""
     params = _run_gloo(synchair_shards, str(tmp_path / "ddp"), _ddp_config())[0][0]
     torch.set_num_threads(1)
-    options = Options(steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000, precision=EXACT)
+    options = Options(
+        steps=3, batch_size=4, eval_every=0, checkpoint_every=3, vertex_parts=1000, precision=EXACT, **PROCESS
+    )
     single = Run(synchair_shards, tmp_path / "one", options, _ddp_config(), log=lambda *_: None)
     single.train()
     np.testing.assert_allclose(losses(tmp_path / "ddp"), losses(tmp_path / "one"), rtol=1e-5)
@@ -213,7 +218,9 @@ def test_two_gloo_processes_share_one_slot_history(synchair_shards, tmp_path):
     all hold the same counts, of every matched child of the global batch."""
     config = small(cycle=False, slot_prior=1.0)
     counts = {rank: c for rank, (_, c) in _run_gloo(synchair_shards, str(tmp_path / "ddp"), config, steps=2).items()}
-    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=1000, precision=EXACT)
+    options = Options(
+        steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=1000, precision=EXACT, **PROCESS
+    )
     single = Run(synchair_shards, tmp_path / "one", options, config, log=lambda *_: None)
     single.train()
     np.testing.assert_array_equal(counts[0], counts[1])
@@ -267,7 +274,7 @@ def test_cli_cpu_time_limit_stops_with_a_checkpoint(synchair_shards, tmp_path):
 def test_checkpoint_holds_the_exact_code_statistics(synchair_shards, tmp_path):
     # The running averages trail the weights (3 steps at momentum 0.1 leave them near
     # their start); the checkpoint's must be the training codes' own moments.
-    options = Options(steps=3, batch_size=2, eval_every=0, checkpoint_every=3, vertex_parts=4)
+    options = Options(steps=3, batch_size=2, eval_every=0, checkpoint_every=3, vertex_parts=4, **PROCESS)
     run = Run(synchair_shards, tmp_path / "r", options, small(cycle=False), log=lambda *_: None)
     run.train()
     model = load_run(tmp_path / "r").model
@@ -277,3 +284,78 @@ def test_checkpoint_holds_the_exact_code_statistics(synchair_shards, tmp_path):
         mu = sampler.mu(root).double()
         assert torch.allclose(sampler.norm.running_mean.double(), mu.mean(0), rtol=1e-4, atol=1e-6)
         assert torch.allclose(sampler.norm.running_var.double(), mu.var(0, unbiased=False), rtol=1e-3, atol=1e-9)
+
+
+def _count_retains(monkeypatch):
+    """Replace glibc's setting (it cannot be undone) by a counter: the list of calls."""
+    calls = []
+    monkeypatch.setattr("dsgnet.train.allocator.retain_freed_memory", lambda *args: calls.append(args) or True)
+    return calls
+
+
+@pytest.mark.parametrize("found", [False, True])
+def test_a_run_with_default_options_leaves_the_process_as_it_found_it(synchair_shards, tmp_path, capsys, caplog,
+                                                                      monkeypatch, found):  # fmt: skip
+    """No determinism switched, no allocator set, nothing printed: the messages go to logging."""
+    retains = _count_retains(monkeypatch)
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(found)
+    caplog.set_level(logging.INFO, logger="dsgnet")
+    try:
+        options = Options(steps=1, batch_size=2, eval_every=0, checkpoint_every=1, vertex_parts=4)
+        Run(synchair_shards, tmp_path / "r", options, small(cycle=False)).train()
+        Run(synchair_shards, tmp_path / "r", options, resume=True).train()  # says "resumed ..."
+        assert torch.are_deterministic_algorithms_enabled() == found
+    finally:
+        torch.use_deterministic_algorithms(before)
+    assert retains == []
+    assert capsys.readouterr().out == ""
+    assert "resumed" in caplog.text
+
+
+def test_a_run_asked_for_them_makes_the_process_settings(synchair_shards, tmp_path, monkeypatch):
+    retains = _count_retains(monkeypatch)
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(False)
+    try:
+        options = Options(steps=1, batch_size=2, eval_every=0, vertex_parts=4, **PROCESS)
+        Run(synchair_shards, tmp_path / "r", options, small(cycle=False), log=lambda *_: None)
+        assert torch.are_deterministic_algorithms_enabled()
+    finally:
+        torch.use_deterministic_algorithms(before)
+    assert len(retains) == 1
+
+
+@pytest.mark.parametrize(
+    ("flags", "expected"), [([], (True, True)), (["--nondeterministic", "--release-freed-memory"], (False, False))]
+)
+def test_cli_flags_reach_the_options(tmp_path, monkeypatch, flags, expected):
+    """dsgnet train and dsgnet demo ask for both settings unless told otherwise; the group never does."""
+
+    class Stop(Exception):
+        pass
+
+    seen = {}
+
+    def fake_run(shards, out, options, *args, **kwargs):
+        seen["train"] = (options.deterministic, options.retain_freed_memory)
+        raise Stop
+
+    def fake_demo(out_dir, **kwargs):
+        seen["demo"] = (kwargs["deterministic"], kwargs["retain_freed_memory"])
+
+    monkeypatch.setattr("dsgnet.train.trainer.Run", fake_run)
+    monkeypatch.setattr("dsgnet.demo.run_demo", fake_demo)
+    retains = _count_retains(monkeypatch)
+    res = CliRunner().invoke(main, ["train", str(tmp_path / "shards"), "--out", str(tmp_path / "r"), *flags])
+    assert isinstance(res.exception, Stop), res.output
+    assert retains == []  # the run does it, from its options
+    res = CliRunner().invoke(main, ["demo", "--out", str(tmp_path / "d"), "-q", *flags])
+    assert res.exit_code == 0, res.output
+    assert seen == {"train": expected, "demo": expected}
+    assert len(retains) == expected[1]  # the demo's preprocessing too
+    memory_flags = [f for f in flags if "memory" in f]
+    res = CliRunner().invoke(main, ["mix", str(tmp_path / "no-run"), "--structure", "a", "--geometry", "b",
+                                    "--out", str(tmp_path / "m"), *memory_flags])  # fmt: skip
+    assert res.exit_code == 1, res.output
+    assert len(retains) == 2 * expected[1]

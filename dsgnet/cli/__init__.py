@@ -4,7 +4,6 @@ import click
 
 from acapkit.version import __version__
 from dsgnet.cli import apps, train
-from dsgnet.train import allocator
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -14,7 +13,6 @@ def main():
 
     Run `dsgnet COMMAND --help` for what a command reads and writes.
     """
-    allocator.retain_freed_memory()  # large CPU tensors reuse the heap instead of faulting in fresh pages
 
 
 for _command in (train.info, train.train, train.demo, apps.reconstruct, apps.generate, apps.interpolate, apps.grid,

@@ -11,6 +11,8 @@ import time
 
 import click
 
+from dsgnet.cli.settings import apply_retain_freed_memory, retain_freed_memory_option
+
 COMMON_HELP = """
 Writes into OUT one folder per shape (part meshes part<k>_<label>.ply|obj coloured by
 label, shape.glb with all parts, tree.json in StructureNet's format), the captioned
@@ -37,6 +39,7 @@ def app_options(fn):
                      help="The run's shards, if they moved (default: the path in RUN/config.json)."),
         click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:1 ..."),
         click.option("--threads", default=0, help="Torch CPU threads (0: torch's default)."),
+        retain_freed_memory_option("decode"),
         click.option("--quiet", "-q", is_flag=True, help="Print nothing."),
     ]  # fmt: skip
     for option in reversed(options):
@@ -73,23 +76,24 @@ def _fail_cleanly(fn):
     return wrapper
 
 
-def _load(run_dir, shards, device, threads):
+def _load(run_dir, shards, device, threads, retain_freed_memory):
     import torch
 
     from dsgnet.runs import load_run
 
+    apply_retain_freed_memory(retain_freed_memory)
     if threads:
         torch.set_num_threads(threads)
     return load_run(run_dir, shards=shards, device=device)
 
 
 def _run_plan(make_plan, run_dir, out, fmt, postprocess, identity_weight, max_parts, max_depth, shards, device, threads,
-              quiet):  # fmt: skip
+              retain_freed_memory, quiet):  # fmt: skip
     from acapkit.cli.progress import Progress
     from dsgnet import apps
 
     t0 = time.perf_counter()
-    run = _load(run_dir, shards, device, threads)
+    run = _load(run_dir, shards, device, threads, retain_freed_memory)
     plan = make_plan(run)
     progress = Progress(len(plan.items), quiet=quiet, label="shapes")
     written = apps.execute(run, plan, out, fmt=fmt, postprocess=postprocess, pp_weights=(1.0, identity_weight),
@@ -255,10 +259,11 @@ def explore(run, a, fix, n, seed, prior, **opts):
 @click.option("--shards", type=click.Path(), default=None, help="The runs' shards, if they moved.")
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--threads", default=0, help="Torch CPU threads (0: torch's default).")
+@retain_freed_memory_option("decode")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing; still writes the JSON.")
 @_fail_cleanly
 def evaluate(runs, benchmark, pairs, n, points, no_emd, split, seed, prior, synchair_seed, max_parts, max_depth,
-             workers, out, shards, device, threads, quiet):  # fmt: skip
+             workers, out, shards, device, threads, retain_freed_memory, quiet):  # fmt: skip
     """Benchmark one or more runs (one table row each: the ablations side by side).
 
     Shapes are compared on --points points sampled uniformly by area on their part
@@ -279,7 +284,7 @@ def evaluate(runs, benchmark, pairs, n, points, no_emd, split, seed, prior, sync
     results = []
     limits = (max_parts, max_depth)
     for run_dir in runs:
-        run = _load(run_dir, shards, device, threads)
+        run = _load(run_dir, shards, device, threads, retain_freed_memory)
         if benchmark == "synchair-mix":
             res = ev.evaluate_mix(run, pairs, points, seed, synchair_seed, not no_emd, limits, split, workers)
         elif benchmark == "reconstruction":

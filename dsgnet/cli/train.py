@@ -6,6 +6,7 @@ import time
 import click
 
 from acapkit.version import __version__
+from dsgnet.cli.settings import apply_retain_freed_memory, deterministic_option, retain_freed_memory_option
 
 
 @click.command()
@@ -85,10 +86,12 @@ def info(device, quiet):
               help="Products of the part VAE's widest layers while training: bfloat16 (mixed precision, "
                    "float32 weights; 1.1-1.2x a step, a looser fit) or float32; auto: bfloat16 on CPUs with "
                    "bfloat16 arithmetic (AVX-512 BF16, AMX), float32 elsewhere. Evaluation is always float32.")
+@deterministic_option
+@retain_freed_memory_option("train")
 @click.option("--quiet", "-q", is_flag=True, help="No progress and no summary.")
 def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, seed, device, resume, no_cycle, no_edges,
           cycle_after, part_vae_first, vertex_parts, checkpoint_every, eval_every, time_limit, cpu_time_limit, threads,
-          precision, quiet):
+          precision, deterministic, retain_freed_memory, quiet):
     """Train DSG-Net on the train split of SHARDS (from `acapkit preprocess`).
 
     Writes into OUT a checkpoint (every --checkpoint-every steps and at the end),
@@ -112,7 +115,8 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
                       weight_decay=weight_decay, part_vae_first=part_vae_first, cycle_after=cycle_after, seed=seed,
                       device=device,
                       vertex_parts=vertex_parts, checkpoint_every=checkpoint_every, eval_every=eval_every,
-                      time_limit=60.0 * time_limit, cpu_time_limit=60.0 * cpu_time_limit, precision=precision)
+                      time_limit=60.0 * time_limit, cpu_time_limit=60.0 * cpu_time_limit, precision=precision,
+                      deterministic=deterministic, retain_freed_memory=retain_freed_memory)
     config = Config(cycle=not no_cycle, edges=not no_edges)
     init_distributed(device)
     try:
@@ -172,8 +176,10 @@ def _train_summary(records, out, seconds, steps_run):
 @click.option("--steps", default=240, show_default=True, type=click.IntRange(min=1),
               help="Training steps (about half a second each on 2 cores, twice that once the cycle joins).")
 @click.option("--workers", default=2, show_default=True, help="Processes for SynChair and preprocessing.")
+@deterministic_option
+@retain_freed_memory_option("train")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing.")
-def demo(out_dir, steps, workers, quiet):
+def demo(out_dir, steps, workers, deterministic, retain_freed_memory, quiet):
     """The main job end to end on a small built-in default (a few minutes on 2 cores).
 
     \b
@@ -195,8 +201,11 @@ def demo(out_dir, steps, workers, quiet):
     from acapkit.errors import InputError
     from dsgnet.demo import run_demo
 
+    apply_retain_freed_memory(retain_freed_memory)  # for the preprocessing too, not only the training run
+
     try:
-        run_demo(out_dir, steps=steps, workers=workers, log=(lambda _m: None) if quiet else click.echo)
+        run_demo(out_dir, steps=steps, workers=workers, log=(lambda _m: None) if quiet else click.echo,
+                 deterministic=deterministic, retain_freed_memory=retain_freed_memory)
     except InputError as exc:
         raise click.ClickException(str(exc)) from None
     except OSError as exc:

@@ -8,7 +8,9 @@ and zeroes new pages: about 150,000 page faults and a quarter of a cycle step's 
 the kernel (benchmarks/bench_training.py prints both). Raising the threshold keeps those
 blocks on the heap, where freed memory is reused; not trimming the heap keeps it there.
 The cost is a process that holds its peak memory until it exits, which suits a training
-or decoding process.
+or decoding process. Nothing in the library calls it unasked: a training run does when
+``Options.retain_freed_memory`` is set, the ``dsgnet`` commands by their
+``--retain-freed-memory`` flag (the default).
 """
 
 import ctypes

@@ -16,12 +16,19 @@ after any checkpoint and resumed continues with the very batches, noise and opti
 state the uninterrupted run would have had, and a run over several processes sees the
 same noise as one process.
 
+The run changes process-wide settings only when its options ask:
+``Options.deterministic`` (torch's deterministic algorithms, for bit-for-bit repeatable
+runs) and ``Options.retain_freed_memory`` (glibc keeps freed memory on the heap); both are
+off for library callers and on for ``dsgnet train``. Its messages go to this module's logger
+unless a ``log`` callback is given.
+
 Multi-GPU / multi-node: start with ``torchrun --nproc-per-node N dsgnet train ...``; every
 process takes an equal share of each global batch and gradients are averaged with
 ``torch.distributed`` (gloo on CPU, NCCL on CUDA) before each step.
 """
 
 import json
+import logging
 import math
 import os
 import time
@@ -41,6 +48,8 @@ from dsgnet.train import checkpoint, tensorboard
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -78,6 +87,14 @@ class Options:
     # "bfloat16" (1.1-1.2x a step on a CPU with bfloat16 arithmetic, but it fit the overfit
     # benchmark's mixes less closely: docs/benchmarks.md); "auto": bfloat16 where native
     precision: str = "float32"
+    # Process-wide settings, made by Run only when asked (``dsgnet train`` asks for both):
+    # torch.use_deterministic_algorithms(True) from the run's start on, so that one seed gives
+    # the same losses bit for bit (no cost measured on the CPU: docs/benchmarks.md)
+    deterministic: bool = False
+    # on a CPU, glibc keeps freed memory on the heap (dsgnet.train.allocator): 1.41x a cycle
+    # step on 2 threads, 1.15x without (docs/benchmarks.md); the process then holds its peak
+    # memory until it exits
+    retain_freed_memory: bool = False
 
 
 PRECISIONS = ("auto", "float32", "bfloat16")
@@ -117,20 +134,22 @@ class Run:
     options : Options
     config : Config or None     network config (ignored when resuming: the checkpoint's)
     resume : bool               continue from ``out/checkpoint.pt`` when it exists
-    log : callable              one line of text per message (rank 0 only)
+    log : callable or None      one line of text per message (rank 0 only); None: this module's logger, at INFO
     """
 
     #: Read and collate the next step's shapes during a step (:meth:`step_inputs`).
     prefetch = True
 
-    def __init__(self, shards, out, options, config=None, resume=False, log=print):
+    def __init__(self, shards, out, options, config=None, resume=False, log=None):
         self.options, self.out = options, str(out)
         self._pool = self._ahead = None
         self.rank, self.world = _dist_info()
-        torch.use_deterministic_algorithms(True)  # sorted, not atomic, accumulation: repeatable runs
+        if options.deterministic:
+            torch.use_deterministic_algorithms(True)  # sorted, not atomic, accumulation: repeatable runs
+        log = logger.info if log is None else log
         self.log = log if self.rank == 0 else (lambda *_: None)
         self.device = torch.device(options.device)
-        if self.device.type == "cpu":
+        if options.retain_freed_memory and self.device.type == "cpu":
             memory.retain_freed_memory()  # a step's large tensors reuse the heap: 1.15-1.8x (dsgnet/train/allocator.py)
         if options.precision not in PRECISIONS:
             raise InputError("--precision", f"is {options.precision!r}; choose one of {', '.join(PRECISIONS)}")
