@@ -87,7 +87,8 @@ def main():
     shards = args.shards or build_shards(folder, parse_range(args.structures), acap_encoding=args.acap_encoding)
     run_dir = os.path.join(folder, "run_nocycle" if args.no_cycle else "run_cycle")
     options = Options(steps=0, batch_size=args.batch_size, lr=args.lr, seed=args.seed, eval_every=0,
-                      checkpoint_every=args.every, precision=args.precision)
+                      checkpoint_every=args.every, precision=args.precision,
+                      deterministic=True, retain_freed_memory=True)  # as its recorded figures were measured
     config = Config(cycle=not args.no_cycle)
     for item in args.weight:
         name, _, value = item.partition("=")

@@ -37,6 +37,7 @@ def tiny_run(synchair_shards, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("tiny") / "run"
     config = Config(feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(8, 4))
-    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8)
+    options = Options(steps=2, batch_size=4, eval_every=0, checkpoint_every=2, vertex_parts=8, deterministic=True,
+                      retain_freed_memory=True)
     Run(synchair_shards, out, options, config, log=lambda *_: None).train()
     return str(out)
