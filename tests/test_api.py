@@ -106,6 +106,11 @@ def test_no_import_circles():
             visit(module, [module])
 
 
+def test_no_module_over_700_lines():
+    long = {m: n for m, p in _modules().items() if (n := sum(1 for _ in open(p))) > 700}
+    assert not long, long
+
+
 def test_encode_decode_round_trip_at_the_top():
     t = acapkit.template()
     assert t.vertices.shape == (5402, 3) and t.faces.shape == (10800, 3)
