@@ -36,14 +36,8 @@ from acapkit.api import (
 )
 from acapkit.errors import AcapkitError, InputError, MeshReadError
 from acapkit.extras import MissingExtra
-
-# The 0.1 module names, kept for one version (CHANGELOG.md lists every move)
-from acapkit.geometry import acap  # noqa: E402
-from acapkit.geometry import boxes as obb  # noqa: E402
 from acapkit.geometry.boxes import Box
 from acapkit.geometry.template import Template
-from acapkit.io import meshes as meshio  # noqa: E402
-from acapkit.parts import tree as parttree  # noqa: E402
 from acapkit.parts.tree import PartNode, PartTree
 from acapkit.registration import Registration, RegistrationOptions
 from acapkit.version import __version__
@@ -52,6 +46,12 @@ from acapkit.version import __version__
 Options = RegistrationOptions
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
+
+# The 0.1 module names, kept for one version (CHANGELOG.md lists every move)
+acap = geometry.acap
+obb = geometry.boxes
+meshio = io.meshes
+parttree = parts.tree
 
 __all__ = [
     "AcapkitError",

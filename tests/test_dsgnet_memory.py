@@ -27,8 +27,10 @@ def _faults_of_fresh_tensors(n_bytes, rounds=3):
 def _faults_in_a_fresh_process(retain):
     """The faults of :func:`_faults_of_fresh_tensors` in a new interpreter, as a training process starts."""
     here = __file__.rsplit("/", 1)[0]
-    script = (f"import sys; sys.path.insert(0, {here!r}); import test_dsgnet_memory as t; from dsgnet.train import allocator; "
-              f"assert allocator.retain_freed_memory() if {retain} else True; print(t._faults_of_fresh_tensors({_MIB64}))")
+    script = (f"import sys; sys.path.insert(0, {here!r}); import test_dsgnet_memory as t; "
+              "from dsgnet.train import allocator; "
+              f"assert allocator.retain_freed_memory() if {retain} else True; "
+              f"print(t._faults_of_fresh_tensors({_MIB64}))")
     return int(subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout)
 
 

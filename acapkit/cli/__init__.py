@@ -50,6 +50,9 @@ def main():
     """
 
 
-for _command in (geometry.template, geometry.obb_command, geometry.encode, geometry.decode, register.register, shards.inspect, shards.export, shards.import_dsgnet_command, synchair.synchair_command, tree.tree, tree.tree_distance_command, view.view):
+for _command in (
+    geometry.template, geometry.obb_command, geometry.encode, geometry.decode, register.register,
+    shards.inspect, shards.export, shards.import_dsgnet_command, synchair.synchair_command,
+    tree.tree, tree.tree_distance_command, importer.import_parts_command, view.view,
+):  # fmt: skip
     main.add_command(_command)
-main.add_command(importer.import_parts_command)
