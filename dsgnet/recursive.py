@@ -5,17 +5,70 @@ one shape, each parent's children as one small tensor. It uses the same blocks a
 :class:`dsgnet.model.DSGNet` and exists to check the batched, level-by-level path
 (the tests compare losses and gradients) and to measure what batching buys
 (``benchmarks/bench_training.py``). It is not used for training.
+
+It imports nothing from :mod:`dsgnet.model` or :mod:`dsgnet.losses`: the child matching
+(:func:`child_cost`, :func:`match_slots`) is written here again from its definition, one
+parent at a time, so that the test compares two implementations rather than one with itself.
 """
 
 from collections import defaultdict
 
 import numpy as np
 import torch
+from scipy.optimize import linear_sum_assignment
 from torch.nn import functional as F
 
-from dsgnet.losses import masked_labels, match_children, matching_cost
-from dsgnet.model import RECON_TERMS, scale_grad
 from dsgnet.nn import act, box_points, kl_divergence, point_chamfer
+
+#: The reconstruction terms of one decode (:data:`dsgnet.model.RECON_TERMS`; the test checks they agree).
+TERMS = ("box", "exists", "label", "leaf", "edges", "sym", "adj", "geometry", "vertex")
+
+
+def scale_grad(x, scale):
+    """``x`` forward; its gradient times ``scale`` backward (``scale * x + (1 - scale) * stop_gradient(x)``)."""
+    return x * scale + x.detach() * (1.0 - scale)
+
+
+def allowed_logits(logits, allowed):
+    """Label logits ``(..., n_labels)`` with the labels not allowed under the parent pushed to -1e4."""
+    return torch.where(allowed, logits, torch.full_like(logits, -1e4))
+
+
+def child_cost(model, sd, slot_points, child_points, child_labels, parent_label):
+    """What giving each true child of one parent each decoded slot costs: ``(k, K)``.
+
+    The paper's cost is the Chamfer distance between the slot's box and the child's
+    (as point sets, 26 points a box). With ``config.match_scores`` = w the slot's own
+    claim on the child adds ``w * (-log sigmoid(exists) - log p(child's label))``; with
+    ``config.slot_prior`` = q, ``-q * log`` of the share of past matches of this (parent
+    label, child label) that took the slot. Nothing here carries a gradient.
+
+    Parameters
+    ----------
+    sd : dict                   the structure decoder's output for this parent (batch of 1)
+    slot_points : (K, 26, 3)     the slots' decoded box points
+    child_points : (k, 26, 3)    the true children's box points
+    child_labels : (k,) long
+    parent_label : int
+    """
+    cost = point_chamfer(slot_points.detach()[None], child_points[:, None])  # (k, K): every child with every slot
+    w, q = model.config.match_scores, model.config.slot_prior
+    if w:
+        exists = sd["exists"][0].detach()
+        log_p = torch.log_softmax(allowed_logits(sd["labels"][0].detach(), model.allowed[parent_label]), dim=-1)
+        cost = cost + w * (-F.logsigmoid(exists)[None] - log_p[:, child_labels].T)
+    if q:
+        counts = model.slot_counts[parent_label][child_labels]  # (k, K)
+        cost = cost - q * torch.log(counts / counts.sum(-1, keepdim=True))
+    return cost
+
+
+def match_slots(cost):
+    """The slot of each true child: the one-to-one assignment of least total cost (Hungarian), ``(k,)`` long."""
+    rows, cols = linear_sum_assignment(cost.detach().cpu().double().numpy())
+    slot = np.empty(len(rows), dtype=np.int64)
+    slot[rows] = cols
+    return torch.as_tensor(slot, device=cost.device)
 
 
 class ShapeTensors:
@@ -83,15 +136,13 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
         sd = model.struct_decoder(fs, use_edges=model.config.edges)
         gd = model.decode_geometry_slots(fg, sd, shape.label[i : i + 1])
         pts = box_points(model.box_head(gd["children"], sd["children"]))[0]  # (K, 26, 3)
-        zero = torch.zeros(len(kids), dtype=torch.long, device=fs.device)
-        cost = matching_cost(model, sd, pts[None], gt_points[kids], shape.label[kids], shape.label[i : i + 1], zero)
-        slot = match_children(cost, zero)
+        slot = match_slots(child_cost(model, sd, pts, gt_points[kids], shape.label[kids], int(shape.label[i])))
         target = torch.zeros_like(sd["exists"][0])
         target[slot] = 1.0
         terms["exists"] = terms["exists"] + F.binary_cross_entropy_with_logits(sd["exists"][0], target, reduction="sum")
         allowed = model.allowed[shape.label[i]]
         for k, node in enumerate(kids):
-            logits = masked_labels(sd["labels"][0, slot[k]], allowed)
+            logits = allowed_logits(sd["labels"][0, slot[k]], allowed)
             terms["label"] = terms["label"] + F.cross_entropy(logits[None], shape.label[node : node + 1])
             leaf = torch.tensor(float(item.leaf[node]), dtype=logits.dtype)
             terms["leaf"] = terms["leaf"] + F.binary_cross_entropy_with_logits(sd["leaf"][0, slot[k]], leaf)
@@ -112,7 +163,7 @@ def decode_shape(model, shape, z_s, z_g, vertex_mask=None):
                 visit(node, f_s, f_g)
 
     visit(0, fs, fg)
-    return {name: terms[name] for name in RECON_TERMS}
+    return {name: terms[name] for name in TERMS}
 
 
 def _relation_terms(model, shape, i, sd, pts, slot, terms):

@@ -11,7 +11,7 @@ from acapkit.shards import open_shards
 from dsgnet import recursive as reference
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.losses import match_children, matching_cost
-from dsgnet.model import PART_TERMS, Config, DSGNet, _pair_parts
+from dsgnet.model import PART_TERMS, RECON_TERMS, Config, DSGNet, _pair_parts
 from dsgnet.nn import (
     LatentNorm,
     MeshConv,
@@ -86,6 +86,17 @@ def test_batched_path_matches_the_per_shape_reference(data, edges):
         assert (batched[name] - walked[name]).abs().max().item() <= 1e-5 * scale + 1e-8, name
     assert out["terms"]["vertex"] > 0 and out["terms"]["geometry"] > 0
     assert (out["terms"]["edges"] > 0) == edges
+
+
+def test_the_reference_matches_children_on_its_own():
+    """The reference path's matching is its own code: it imports neither the model nor its losses."""
+    import ast
+
+    tree = ast.parse(open(reference.__file__).read())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not imported & {"dsgnet.model", "dsgnet.losses"}, imported
+    assert reference.TERMS == RECON_TERMS
 
 
 def test_cycle_terms_reach_both_encoders(data):
