@@ -155,35 +155,114 @@ def test_evaluate_agrees_with_direct_metric_calls(tiny_run, ids, tmp_path):
                     "--points", "128", *TINY[:4], "-o", out)  # fmt: skip
     assert result.exit_code == 0, result.output
     assert "CD x1e-3" in result.output and "128 points" in result.output
+    assert "sampling floor" in result.output and "CD/floor" in result.output
     data = json.load(open(out))
     assert data["points"] == 128 and len(data["rows"]) == 2  # one row per run
     row = data["rows"][0]["shapes"][0]
+    (sid,) = ev.draw_ids(ids, 1, seed=0)
+    assert row["shape_id"] == sid
     run = load_run(tiny_run)
-    z_s, z_g = run.encode([ids[0]])
+    z_s, z_g = run.encode([sid])
     geom = apps.decoded_geometry(run, run.decode(z_s, z_g, 4, 1)[0])
-    pred, truth = ev.shape_points(geom, 128, seed=0), ev.stored_points(run, ids[0], 128, seed=0)
+    pred, truth = ev.shape_points(geom, 128, seed=0), ev.stored_points(run, sid, 128, seed=0)
     assert row["cd"] == pytest.approx(metrics.chamfer(pred, truth), rel=1e-12)
     assert row["emd"] == pytest.approx(metrics.emd(pred, truth), rel=1e-12)
-    assert row["his"] == tree_score(run.shards.get(ids[0], features=False).tree, geom.tree)
-    assert data["rows"][0]["figures"]["cd"] == pytest.approx(row["cd"])
-
-    mix = tmp_path / "mix.json"
-    result = invoke("evaluate", tiny_run, "-b", "synchair-mix", "--split", "all", "--pairs", "2", "--points", "128",
-                    *TINY[:4], "--no-emd", "-o", mix)  # fmt: skip
-    assert result.exit_code == 0, result.output
-    pair = json.load(open(mix))["rows"][0]["shapes"][0]
-    a, b = pair["structure_of"], pair["geometry_of"]
-    za, _ = run.encode([a])
-    _, zb = run.encode([b])
-    geom = apps.decoded_geometry(run, run.decode(za, zb, 4, 1)[0])
-    truth = apps.synchair_truth(run, *pair["truth"])
-    expected = metrics.chamfer(ev.shape_points(geom, 128, seed=0), ev.shape_points(truth, 128, seed=0))
-    assert pair["cd"] == pytest.approx(expected, rel=1e-6) and pair["emd"] is None  # batched vs single encode
+    assert row["his"] == tree_score(run.shards.get(sid, features=False).tree, geom.tree)
+    figures = data["rows"][0]["figures"]
+    assert figures["cd"] == pytest.approx(row["cd"])
+    floor = data["baselines"]["sampling_floor"]
+    assert floor["cd"] == pytest.approx(metrics.chamfer(ev.stored_points(run, sid, 128, seed=ev.RESAMPLE), truth))
+    assert figures["cd_over_floor"] == pytest.approx(figures["cd"] / floor["cd"])
+    assert set(data["baselines"]) == {"sampling_floor", "stored_features", "representation"}  # SynChair: all three
+    assert "baselines" not in data["rows"][1]  # the same shards: the top-level baselines are its own
 
     gen = tmp_path / "gen.json"
     result = invoke("evaluate", tiny_run, "-b", "generation", "--split", "all", "--n", "3", "--points", "128",
                     *TINY[:4], "-o", gen)  # fmt: skip
     assert result.exit_code == 0, result.output
-    figures = json.load(open(gen))["rows"][0]["figures"]
+    data = json.load(open(gen))
+    figures = data["rows"][0]["figures"]
     assert figures["generated"] == 3 and figures["references"] == len(ids)
     assert figures["coverage_cd"] > 0 and 0 <= figures["coverage_fraction"] <= 1
+    halves = data["baselines"]["test_halves"]
+    assert halves["generated"] + halves["references"] == len(ids) and halves["coverage_cd"] > 0
+
+
+def test_mix_truth_is_the_generator_s_shape_with_a_s_structure_and_b_s_geometry(tiny_run, tmp_path):
+    """The truth is rebuilt here from the shards' generator ids and acapkit.datasets.synchair, not read
+    from the output under test: with A and B swapped anywhere in evaluate_mix this fails."""
+    from acapkit.datasets import synchair
+
+    mix = tmp_path / "mix.json"
+    result = invoke("evaluate", tiny_run, "-b", "synchair-mix", "--split", "all", "--pairs", "2", "--points", "128",
+                    *TINY[:4], "--no-emd", "-o", mix)  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "copy A (structure source)" in result.output
+    data = json.load(open(mix))
+    run = load_run(tiny_run)
+    for k, pair in enumerate(data["rows"][0]["shapes"]):
+        a, b = pair["structure_of"], pair["geometry_of"]
+        meta_a, meta_b = (run.shards.get(x, features=False, vertices=False).meta for x in (a, b))
+        assert meta_a["structure"] != meta_b["structure"] and meta_a["geometry"] != meta_b["geometry"]
+        meshes = synchair.shape_meshes(meta_a["structure"], meta_b["geometry"], seed=0)
+        truth = metrics.sample_shape([(m[2], m[3]) for m in meshes], 128, seed=k)
+        za, _ = run.encode([a])
+        _, zb = run.encode([b])
+        geom = apps.decoded_geometry(run, run.decode(za, zb, 4, 1)[0])
+        expected = metrics.chamfer(ev.shape_points(geom, 128, seed=k), truth)
+        assert pair["cd"] == pytest.approx(expected, rel=1e-6) and pair["emd"] is None  # batched vs single encode
+        assert pair["his"] == tree_score(run.shards.get(a, features=False).tree, geom.tree)
+    baselines = data["baselines"]
+    assert set(baselines) == {"sampling_floor", "copy_structure_source", "copy_geometry_source"}
+    assert all(baselines[name]["count"] == 2 and baselines[name]["emd"] is None for name in baselines)
+    figures = data["rows"][0]["figures"]
+    assert figures["cd_over_floor"] == pytest.approx(figures["cd"] / baselines["sampling_floor"]["cd"])
+
+
+def _registered(shards, sid):
+    rec = shards.get(sid, features=False)
+    return apps.ShapeGeometry(rec.vertices.astype(np.float64), list(rec.labels), np.asarray(rec.semantic_ids), rec.tree)
+
+
+def test_mix_baselines_order_when_a_and_b_differ(synchair_shards):
+    """No model: the sampling floor is below both copies; copying A has A's tree (HIS 0), copying B not."""
+    from acapkit.datasets import synchair
+    from acapkit.shards import open_shards
+
+    shards = open_shards(synchair_shards)
+    meta = {sid: shards.get(sid, features=False, vertices=False).meta for sid in shards.ids}
+    a, b = next(
+        (a, b)
+        for a in meta
+        for b in meta
+        if meta[a]["structure"] != meta[b]["structure"] and meta[a]["geometry"] != meta[b]["geometry"]
+    )
+    meshes = synchair.shape_meshes(meta[a]["structure"], meta[b]["geometry"], seed=0)
+    truth = apps.ShapeGeometry(np.stack([m[2] for m in meshes]), [m[0] for m in meshes], np.zeros(len(meshes)))
+    A, B = _registered(shards, a), _registered(shards, b)
+    out = ev.mix_baselines([truth], [A], [B], points=512, with_emd=True)
+    floor, copy_a, copy_b = out["sampling_floor"], out["copy_structure_source"], out["copy_geometry_source"]
+    assert 0 < floor["cd"] < copy_a["cd"] and floor["cd"] < copy_b["cd"]
+    assert 0 < floor["emd"] < copy_a["emd"] and floor["emd"] < copy_b["emd"]
+    assert floor["his"] == 0 and copy_a["his"] == 0 and copy_b["his"] > 0
+    assert truth.tree is None  # the baselines left their inputs alone
+    # the truth returned as its own prediction, on the same seeds: zero, below the floor
+    assert ev.copy_baseline([truth], [truth], 512, [A.tree], with_emd=False)["cd"] == 0.0
+
+
+def test_draws_are_seeded_and_spread_over_the_stored_order():
+    ids = [f"s{k:03d}" for k in range(100)]
+    first = ev.draw_ids(ids, 10, seed=0)
+    assert first == ev.draw_ids(ids, 10, seed=0) and first != ev.draw_ids(ids, 10, seed=1)
+    assert first == sorted(first) and len(set(first)) == 10 and first != ids[:10]
+    assert max(first) > "s050"  # not the first structures only
+    assert ev.draw_ids(ids, None) == ids and ev.draw_ids(ids, 200) == ids
+
+
+def test_generation_floor_splits_the_references_in_seeded_halves(rng):
+    clouds = [rng.normal(size=(64, 3)) + k for k in range(6)]
+    trees = [{"label": "chair", "children": []} for _ in clouds]
+    out = ev.generation_floor(clouds, trees, seed=3, workers=1)
+    assert out == ev.generation_floor(clouds, trees, seed=3, workers=1)
+    assert out["generated"] == 3 and out["references"] == 3 and out["coverage_his"] == 0
+    assert ev.generation_floor(clouds[:1], trees[:1]) is None

@@ -199,6 +199,12 @@ def stored_geometry(run, shape_id):
     return ShapeGeometry(decode_shape(rec), list(rec.labels), np.asarray(rec.semantic_ids), rec.tree)
 
 
+def registered_geometry(run, shape_id):
+    """A stored shape's registered part meshes (its stored vertices, float64), with its tree."""
+    rec = run.shards.get(shape_id, features=False)
+    return ShapeGeometry(rec.vertices.astype(np.float64), list(rec.labels), np.asarray(rec.semantic_ids), rec.tree)
+
+
 def synchair_pair(run, a, b):
     """``(structure of a, geometry of b)`` when both are SynChair shapes, else None."""
     if run.shards.category != "SynChair":

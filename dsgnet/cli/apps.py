@@ -232,7 +232,7 @@ def explore(run, a, fix, n, seed, prior, **opts):
     "n",
     default=None,
     type=int,
-    help="generation: samples (default 1000); reconstruction: first N test shapes (default all).",
+    help="generation: samples (default 1000); reconstruction: N test shapes drawn at random with --seed (default all).",
 )
 @click.option("--points", default=2048, show_default=True, help="Points sampled per shape for CD / EMD.")
 @click.option("--no-emd", is_flag=True, help="Skip EMD (exact EMD costs 1-7 s per shape at 2048 points).")
@@ -243,7 +243,12 @@ def explore(run, a, fix, n, seed, prior, **opts):
     show_default=True,
     help="The shapes: pairs, shapes to reconstruct, or generation's references.",
 )
-@click.option("--seed", default=0, show_default=True, help="Seeds the pairs / the samples.")
+@click.option(
+    "--seed",
+    default=0,
+    show_default=True,
+    help="Seeds the pairs, reconstruction's draw of --n shapes, generation's samples and test-set halves.",
+)
 @prior_option
 @click.option("--synchair-seed", default=0, show_default=True, help="The seed the SynChair set was generated with.")
 @click.option("--max-parts", default=64, show_default=True, help="Stop growing a decoded tree at this many leaves.")
@@ -277,20 +282,33 @@ def evaluate(runs, benchmark, pairs, n, points, no_emd, split, seed, prior, sync
     reconstruction  each test shape from its own codes vs its registered parts.
     generation      --n samples (default 1000) vs the test shapes: coverage and
                     quality (lower is better) under CD and HIS; 1000 in a few minutes.
+
+    Below the runs, baselines on the same shapes, points and seeds (no model; EMD
+    on them too unless --no-emd): synchair-mix: the sampling floor (the truth against
+    a second point sample of itself), copy A and copy B (a source returned unchanged);
+    reconstruction: the sampling floor, the stored features decoded and, on SynChair,
+    the registered parts against the generator's surface; generation: one random half
+    of the test set against the other. CD/floor: CD over the sampling floor's.
     """
     from acapkit.io.atomic import write_atomic
     from dsgnet import evaluate as ev
 
     results = []
     limits = (max_parts, max_depth)
+    scored = {}  # shards folder -> baselines: runs on the same shards share them
     for run_dir in runs:
         run = _load(run_dir, shards, device, threads, retain_freed_memory)
+        baselines = scored.get(run.shards.folder, True)
         if benchmark == "synchair-mix":
-            res = ev.evaluate_mix(run, pairs, points, seed, synchair_seed, not no_emd, limits, split, workers)
+            res = ev.evaluate_mix(run, pairs, points, seed, synchair_seed, not no_emd, limits, split, workers,
+                                  baselines=baselines)  # fmt: skip
         elif benchmark == "reconstruction":
-            res = ev.evaluate_reconstruction(run, n, points, not no_emd, limits, split, workers)
+            res = ev.evaluate_reconstruction(run, n, points, not no_emd, limits, split, workers, seed=seed,
+                                             synchair_seed=synchair_seed, baselines=baselines)  # fmt: skip
         else:
-            res = ev.evaluate_generation(run, n or 1000, points, seed, limits, workers, split, prior=prior)
+            res = ev.evaluate_generation(run, n or 1000, points, seed, limits, workers, split, prior=prior,
+                                         baselines=baselines)  # fmt: skip
+        scored.setdefault(run.shards.folder, res.baselines)
         results.append(res)
     out = out or f"evaluate-{benchmark}.json"
     settings = {"split": split, "pairs": pairs, "n": n, "seed": seed, "prior": prior, "synchair_seed": synchair_seed,
@@ -299,5 +317,5 @@ def evaluate(runs, benchmark, pairs, n, points, no_emd, split, seed, prior, sync
     write_atomic(out, lambda fh: fh.write(text))
     if not quiet:
         click.echo(f"{benchmark}: {points} points per shape, CD on squared distances")
-        click.echo(ev.format_table(*ev.table_rows(benchmark, results)))
+        click.echo(ev.format_table(*ev.table_rows(benchmark, results, results[0].baselines)))
         click.echo(f"-> {os.path.abspath(out)}")
