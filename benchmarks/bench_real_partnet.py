@@ -9,7 +9,8 @@ tree is checked with ``validate_tree`` as the preprocess does (default label set
 10 children), and with no bound on children and no label check, so that registration is
 measured on every leaf. Each leaf is registered with the default options, one thread
 (``--workers N``: N processes, one part each at a time); seconds are the registration's
-own wall time. Per shape and overall: Chamfer and Hausdorff over the part's diagonal,
+CPU seconds (its process's, the figure to read on a shared machine, the quality report
+included). Per shape and overall: Chamfer and Hausdorff over the part's diagonal,
 folded parts, parts over the 5e-3 ACAP round trip, seconds per part; then the ten worst
 parts by Chamfer. ``--png DIR``: the six worst parts, each beside its registration.
 """
@@ -21,6 +22,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import collections  # noqa: E402
+import time  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -71,14 +73,16 @@ def register_part(job):
 
     shape, part_id, label, vertices, faces = job
     v, f, _ = clean_mesh(vertices, faces)
+    cpu = time.process_time()
     r = register(vertices, faces)
+    cpu = time.process_time() - cpu
     rep = r.report
     return {
         "shape": shape, "id": part_id, "label": label, "vertices": len(v), "faces": len(f),
         "open_edges": open_edges(f), "chamfer": rep["chamfer_mean"], "hausdorff": rep["hausdorff"],
         "folded": bool(rep["folded"]), "inverted": rep["inverted_triangles"], "round_trip": rep["acap_roundtrip_max"],
-        "seconds": rep["seconds"], "start": rep["start"], "flat": bool(rep["flat"]),
-        "fits": rep.get("fits", True), "registered": r.vertices,
+        "seconds": cpu, "start": rep["start"], "flat": bool(rep["flat"]),
+        "fits": rep.get("fits", True), "fit_problem": rep.get("fit_problem"), "registered": r.vertices,
     }  # fmt: skip
 
 
@@ -220,6 +224,10 @@ def main():
     print(f"\nparts that miss a per-part target ({len(missed)}: Chamfer over 2e-2, Hausdorff over 5e-2, folded, "
           "round trip over 5e-3)")  # fmt: skip
     print_worst(missed, None)
+    unfit = [r for r in rows if not r["fits"]]
+    print(f"\nparts one deformed box does not fit ({len(unfit)}; the report's fit_problem)")
+    for r in unfit:
+        print(f"{r['shape']}/{r['id']} {r['label'].split('/')[-1]}: {r['fit_problem']}")
     if args.png:
         for path in write_pictures(args.png, rows, meshes):
             print(f"picture: {path}")

@@ -337,6 +337,7 @@ def test_flat_ring_registers_without_folds_over_its_outer_outline():
     assert r["start"] == "radial" and r["flat"] and r["inverted_triangles"] == 0 and not r["folded"], r
     assert r["acap_roundtrip_max"] < 5e-3 and r["acap_roundtrip_mean"] < 5e-4, r
     assert r["hausdorff"] < 0.18, r  # the spanned hole: its radius over the diagonal is 0.177
+    assert not r["fits"] and "2 opening(s)" in r["fit_problem"]  # named, not written as if fine
 
 
 def test_cli_register_warns_about_a_fold_and_reports_the_round_trip(tmp_path, monkeypatch):
@@ -375,3 +376,126 @@ def test_a_bent_part_registers_the_same_twice_in_one_process():
     first, second = (registration.register(v, f, FAST) for _ in range(2))
     assert first.report["start"] == "bent"
     assert np.array_equal(first.vertices, second.vertices)
+
+
+# -- real PartNet-Mobility parts (issue 31), as procedural fixtures -----------------------
+
+
+def _two_sided(v, f):
+    """Every face twice, once each way: PartNet-Mobility's meshes are two-sided."""
+    return np.asarray(v, dtype=np.float64), np.vstack([f, np.asarray(f)[:, ::-1]])
+
+
+def _long_quad(length=1.34, width=0.2):
+    """A rectangle of two triangles 6.7 times longer than wide (a cabinet's base side panel)."""
+    return np.array([[0, 0, 0], [length, 0, 0], [length, width, 0], [0, width, 0.0]]), np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def _u_strip(width=0.4, height=0.25, depth=0.08, segments=8):
+    """An open U-shaped strip of zero thickness (a seat support): three rectangles, ``segments`` quads each."""
+    corners = np.array([[-width / 2, height], [-width / 2, 0], [width / 2, 0], [width / 2, height]])
+    t = np.linspace(0.0, 1.0, segments, endpoint=False)[:, None]
+    path = np.vstack([a + t * (b - a) for a, b in zip(corners[:-1], corners[1:])] + [corners[-1:]])
+    n = len(path)
+    v = np.vstack([np.column_stack([path, np.zeros(n)]), np.column_stack([path, np.full(n, depth)])])
+    i = np.arange(n - 1)
+    return v, np.vstack([np.column_stack([i, i + 1, n + i + 1]), np.column_stack([i, n + i + 1, n + i])])
+
+
+def _open_box(size=(0.08, 0.3, 0.08)):
+    """A box without its top face (a table leg modelled without the face against the top)."""
+    import trimesh
+
+    b = trimesh.creation.box(size)
+    return np.asarray(b.vertices), np.asarray(b.faces)[b.face_normals[:, 1] < 0.5]
+
+
+def _fork(post=0.3, arm=0.25, angle=0.6, width=0.03):
+    """A caster stem: a top plate with a vertical post and a slanted arm below it, three boxes."""
+    import trimesh
+
+    plate = trimesh.creation.box([0.16, 0.02, 0.06])
+    plate.apply_translation([0.03, 0.01, 0.0])
+    stem = trimesh.creation.box([width, post, width])
+    stem.apply_translation([-0.03, -post / 2, 0.0])
+    slant = trimesh.creation.box([width, arm, width])
+    slant.apply_transform(trimesh.transformations.rotation_matrix(angle, [0, 0, 1]))
+    slant.apply_translation([0.03 + np.sin(angle) * arm / 2, -np.cos(angle) * arm / 2, 0.0])
+    m = trimesh.util.concatenate([plate, stem, slant])
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def test_clean_mesh_drops_faces_repeated_either_way():
+    v, f = _two_sided(*_long_quad())
+    cv, cf, notes = registration.clean_mesh(v, np.vstack([f, f[:1]]))
+    assert len(cf) == 2 and notes["dropped_repeated_faces"] == 3
+    assert np.array_equal(cv[cf], v[f[:2]])  # the first of each, as wound
+
+
+def test_a_long_two_sided_quad_registers_from_its_box_without_folds():
+    # from the radial start (the box mapped onto its own rectangle) it folded 21 faces, round trip 1.6e-2
+    v, f = _two_sided(*_long_quad())
+    size, B = np.array([1.34, 0.2, 5.4e-3]), np.diag([2.68, 0.4, 1.08e-2])
+    assert _radial_placement(v - [0.67, 0.1, 0.0], f, np.eye(3), size, B) is None
+    result = registration.register(v, f, FAST)
+    r = result.report
+    assert r["flat"] and r["start"] == "box" and not r["folded"] and r["acap_roundtrip_max"] < 1e-3, r
+    half = 0.5 * result.box.size.min() / r["diagonal"]
+    assert abs(r["chamfer_mean"] - half) < 0.2 * half and r["fits"] and r["fit_problem"] is None
+
+
+def test_sheet_faces_are_one_layer_pieces_only():
+    from acapkit.registration.sheets import sheet_faces
+
+    def sheets(v, f):
+        v, f, _ = registration.clean_mesh(v, f)
+        v = (v - v.mean(axis=0)) / np.linalg.norm(np.ptp(v, axis=0))
+        box = obb.fit_obb(v)
+        return sheet_faces(v, f, registration.outward_normals(v - box.center, f, (box.rotation, box.size)))
+
+    assert sheets(*_u_strip()).all() and sheets(*_two_sided(*_u_strip())).all()
+    two_layers = (
+        np.vstack([_long_quad()[0], _long_quad()[0] + [0.0, 0.0, 0.03]]),
+        np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]]),
+    )  # a panel's top and bottom, no rim (PartNet's drawer bottoms)
+    for v, f in (procedural.cad_slab(), _open_box(), two_layers, _fork()):
+        assert not sheets(v, f).any()
+
+
+def test_an_open_u_strip_is_wrapped_from_its_bent_start_and_flagged():
+    # from the box (no two-sided target) the template filled the U as a slab: Chamfer 6.3e-2,
+    # Hausdorff 0.42; wrapped from the box bent along the strip it closes onto both sides,
+    # but rounds the strip's two sharp corners, so one box still does not fit it
+    r = registration.register(*_u_strip(), FAST).report
+    assert r["sheet_faces"] == 48 and r["sheets_wrapped"] and r["start"] == "bent", r
+    assert r["chamfer_mean"] < 2e-2 and r["hausdorff"] < 0.16, r
+    assert not r["fits"] and "1 opening(s)" in r["fit_problem"]
+
+
+def test_a_fit_that_leaves_a_branch_bare_is_tried_from_the_box_too():
+    # the centre curve of a caster stem runs from the plate down the slanted arm, and the fit
+    # from the box bent along it leaves the post bare (more than 0.05 of the diagonal from the
+    # template), so the box's fit is tried too and the lower Hausdorff distance kept: on
+    # PartNet's caster stems the box's (0.18 -> 0.05-0.06), on this fork of three boxes the
+    # bent one (0.08; from the box the template spans the notch between post and arm, 0.14)
+    r = registration.register(*_fork(), FAST).report
+    assert r["box_refit"] is False and r["start"] == "bent" and r["uncovered"] > 0.05, r
+    assert r["hausdorff"] < 0.09 and not r["fits"], r
+
+
+def test_a_box_without_a_face_is_named_as_not_fitting():
+    r = registration.register(*_open_box(), FAST).report
+    assert not r["folded"] and r["hausdorff"] > quality.FIT_HAUSDORFF  # the template closes the opening
+    assert not r["fits"] and "spans an opening" in r["fit_problem"] and "1 opening(s)" in r["fit_problem"]
+
+
+def test_openings_and_holes_count_boundary_loops_and_genus():
+    import trimesh
+
+    torus = trimesh.creation.torus(0.2, 0.05)
+    assert quality._openings_and_holes(np.asarray(torus.faces), len(torus.vertices)) == (0, 1)
+    v, f = procedural.flat_ring()
+    assert quality._openings_and_holes(f, len(v)) == (2, 0)
+    v, f = _open_box()
+    assert quality._openings_and_holes(f, len(v)) == (1, 0)
+    assert quality._openings_and_holes(_two_sided(*_long_quad())[1], 4) == (1, 0)

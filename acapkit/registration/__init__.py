@@ -12,6 +12,7 @@ other:
 - :mod:`.levels`: the template at each resolution of the fit
 - :mod:`.start`: the start placements and the outline and sharp-edge helpers
 - :mod:`.quality`: :func:`quality_report`, :func:`acap_round_trip`, :func:`count_inverted`
+- :mod:`.sheets`: which pieces are open single sheets, and the two-sided target around them
 - :mod:`.fit`: :func:`register` and the per-level fit
 """
 

@@ -45,7 +45,9 @@ from acapkit.registration.levels import _level, _upsampling
 from acapkit.registration.mesh import _barycentric, clean_mesh, outward_normals
 from acapkit.registration.options import Registration, RegistrationOptions
 from acapkit.registration.quality import quality_report
+from acapkit.registration.sheets import sheet_faces, two_sided_sheets
 from acapkit.registration.start import (
+    COVERAGE,
     _has_reflex_edge,
     _outline_samples,
     _radial_placement,
@@ -91,25 +93,42 @@ def register(vertices, faces, options=RegistrationOptions(), source="part"):  # 
     face_normals = outward_normals(target_v, f, (box.rotation, box.size / scale))
     normals = face_normals[sample_faces]
     samples, normals, flat = _two_sided_if_flat(samples, normals, target_v, f, box, scale, seed=options.seed)
-    reverse = samples[:: max(1, len(samples) // options.reverse_samples)]
-
+    sheet = np.zeros(len(f), dtype=bool) if flat else sheet_faces(target_v, f, face_normals)
     # the template placed in the box (the regulariser's rest shape): x = B p, B = R diag(size) * 2
     B = box.rotation * (box.size * 2.0) / scale
+    ratio = 0.0 if flat else options.bent_start  # a sheet has no centre curve to bend along
     spacing = np.sqrt(topology.face_areas(target_v, f).sum() / len(samples))  # between samples
+
+    def start_on(samples, coverage=COVERAGE):
+        distance = _SampleDistance(samples)
+        reflex = lambda: _has_reflex_edge(target_v, f, face_normals)  # noqa: E731 (asked only where needed)
+        return (distance, *_start(samples, box.rotation, box.size / scale, B, distance, ratio, reflex, coverage))
+
+    start_name = "box"
+    if sheet.any():
+        # one-layer pieces, not flat (a U strip, a bent panel): wrapped from both sides, as a
+        # flat part is, where the template starts bent along them; its bent start rounds their
+        # sharp bends (a U strip's corners: 5 times the box's farthest sample, so any coverage
+        # test fails), and the fit from it is checked against the box's below. From the box,
+        # the two-sided target only pulls the box's far faces through the sheet (186-252
+        # folded faces on PartNet's bent base panels): the one-sided target is kept there
+        half = 0.5 * options.min_thickness * box.size.max() / scale
+        wrapped = two_sided_sheets(samples, normals, sample_faces, target_v, f, sheet, half, seed=options.seed)
+        distance, place, start_name = start_on(wrapped[0], np.inf)
+        if start_name == "bent":
+            samples, normals = wrapped
+    sheets_wrapped = bool(sheet.any() and start_name == "bent")
+    if start_name != "bent":
+        distance, place, start_name = start_on(samples)
+    reverse = samples[:: max(1, len(samples) // options.reverse_samples)]
     target = _Target(samples, normals, spacing)
-    # a sheet has no centre curve to bend along: it starts from the box, or from the box
-    # mapped onto its outline (below)
-    distance = _SampleDistance(samples)
-    ratio = 0.0 if flat else options.bent_start
-    place, start_name = _start(
-        samples, box.rotation, box.size / scale, B, distance, ratio, lambda: _has_reflex_edge(target_v, f, face_normals)
-    )
+    asked = options
     if start_name in ("bent", "profile"):
         options = replace(options, reverse_weight=0.0)
     radial = _radial_placement(target_v, f, box.rotation, box.size / scale, B) if flat else None
     fine = _level(options.levels[-1][0])  # the template's own level: the result is on its vertices
 
-    def fold_free_fit(first):
+    def fold_free_fit(first, options):
         iterations, rigid0, rigid1 = options.fold_free_restart
         rigidity = (rigid0, rigid1)
         edges = None  # a sheet's edges are its outline, which its rim samples already cover
@@ -123,22 +142,10 @@ def register(vertices, faces, options=RegistrationOptions(), source="part"):  # 
             return y, 0  # the untangle made it worse (it can: 2 folded faces became 807 on a disc)
         return z, steps
 
-    refit = restart = None
-    t = fine.vertices
-    radial_first = radial is not None and distance(radial(t)) < options.bent_start * distance(place(t))
-    if options.fold_free_restart and radial_first:
-        # a sheet whose outline is not its box (a disc): the fit from the box folds where
-        # the box's corners must retract onto the outline (115 faces); from the radial start
-        # with fold-free steps it does not, and the coarse levels would only cost time
-        x, untangle_steps = fold_free_fit(radial)
-        start_name = "radial"
-    elif options.fold_free_restart and start_name == "profile":
-        # a branching part (a T) or one with a sharp concave edge (an L): the profile start
-        # is fold-free and already has the reflex corners; the coarse-to-fine fit from it
-        # folded 88 faces on the T, which the restart then had to undo from this same
-        # start, so it takes the fold-free fit alone
-        x, untangle_steps = fold_free_fit(place)
-    else:
+    def levels_fit(place, options):
+        """The coarse-to-fine fit from ``place``, then the fold-free refit and restart where
+        it folds: ``(x, untangle_steps, refit, restart)``."""
+        refit = restart = None
         x, level_start = _fit_levels(place, B, target, reverse, options)
         x, untangle_steps = _untangle(x, fine, target.project)
         # the refit never folds more than its start, the untangled coarse fit; where that is
@@ -152,21 +159,62 @@ def register(vertices, faces, options=RegistrationOptions(), source="part"):  # 
             if refit:
                 x, untangle_steps = y, steps
         if options.fold_free_restart and _folded_faces(fine, x).any():
-            y, steps = fold_free_fit(place)
+            y, steps = fold_free_fit(place, options)
             fewer = _folded_faces(fine, y).sum() < _folded_faces(fine, x).sum()
             restart = bool(fewer and distance(y) <= 2.0 * distance(x))
             if restart:
                 x, untangle_steps = y, steps
+        return x, untangle_steps, refit, restart
+
+    refit = restart = None
+    t = fine.vertices
+    radial_first = radial is not None and distance(radial(t)) < options.bent_start * distance(place(t))
+    if options.fold_free_restart and radial_first:
+        # a sheet whose outline is not its box (a disc): the fit from the box folds where
+        # the box's corners must retract onto the outline (115 faces); from the radial start
+        # with fold-free steps it does not, and the coarse levels would only cost time
+        x, untangle_steps = fold_free_fit(radial, options)
+        start_name = "radial"
+    elif options.fold_free_restart and start_name == "profile":
+        # a branching part (a T) or one with a sharp concave edge (an L): the profile start
+        # is fold-free and already has the reflex corners; the coarse-to-fine fit from it
+        # folded 88 faces on the T, which the restart then had to undo from this same
+        # start, so it takes the fold-free fit alone
+        x, untangle_steps = fold_free_fit(place, options)
+    else:
+        x, untangle_steps, refit, restart = levels_fit(place, options)
+    uncovered = distance.uncovered(x)
+    box_refit = None
     registered = x * scale + centre
+    report = None
+    if start_name in ("bent", "profile") and uncovered > asked.max_uncovered:
+        # the part's centre curve missed a branch (a caster stem's post beside its slanted
+        # fork: the fit from the bent box left the post bare, 0.18 of the diagonal away); the
+        # box holds the whole part, and its fit, with the reverse pull, reaches the branch.
+        # The quality reports decide (the lower Hausdorff distance): around a U strip the box
+        # is a slab, which leaves no sample bare but lies far from the strip, and on a fork
+        # of three boxes it spans the notch between post and arm
+        y, steps, box_levels_refit, box_restart = levels_fit(lambda p: p @ B.T, asked)
+        report = quality_report(registered, v, f, options.report_samples, options.seed, box=box)
+        from_box = quality_report(y * scale + centre, v, f, options.report_samples, options.seed, box=box)
+        box_refit = bool(from_box["hausdorff"] < report["hausdorff"])
+        if box_refit:
+            x, untangle_steps, refit, restart, start_name = y, steps, box_levels_refit, box_restart, "box"
+            uncovered, registered, report = distance.uncovered(x), y * scale + centre, from_box
     seconds = time.perf_counter() - start
-    report = quality_report(registered, v, f, options.report_samples, options.seed, box=box)
+    if report is None:
+        report = quality_report(registered, v, f, options.report_samples, options.seed, box=box)
     report.update(
         cleaning=notes,
         start=start_name,
         flat=flat,
+        sheet_faces=int(sheet.sum()),
+        sheets_wrapped=sheets_wrapped,
         untangle_steps=untangle_steps,
         fold_free_refit=refit,
         fold_free_restart=restart,
+        box_refit=box_refit,
+        uncovered=round(float(uncovered), 5),
         seconds=round(seconds, 4),
         report_seconds=round(time.perf_counter() - start - seconds, 4),
     )

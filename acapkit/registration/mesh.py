@@ -7,7 +7,12 @@ from acapkit.geometry import topology
 
 
 def clean_mesh(vertices, faces, source="part"):
-    """Weld duplicated vertices and drop degenerate or non-finite faces, keeping the shape.
+    """Weld duplicated vertices and drop degenerate, non-finite or repeated faces, keeping the shape.
+
+    A face on the same three vertices as an earlier one, wound either way, is dropped:
+    PartNet-Mobility's meshes are two-sided, every triangle given twice, once each way,
+    which closes every edge of an open sheet and puts four faces on every edge of a
+    closed one (so no edge would read as sharp, :func:`~acapkit.registration.start._sharp_edge_points`).
 
     Parameters
     ----------
@@ -57,6 +62,9 @@ def clean_mesh(vertices, faces, source="part"):
     f = f[good]
     if len(f) == 0:
         raise InputError(source, "every face is degenerate (no surface area)")
+    _, first_face = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    notes["dropped_repeated_faces"] = int(len(f) - len(first_face))
+    f = f[np.sort(first_face)]
     used = np.unique(f)
     remap = np.full(len(v), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))

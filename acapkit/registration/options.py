@@ -53,6 +53,11 @@ class RegistrationOptions:
                                reflected ACAP features at its corners (det <= 0) before any
                                fitting, so flat parts are registered onto a box this thick
                                (their Chamfer distance is then about half of it)
+    max_uncovered : float      where the fit from the bent or profile start leaves 1% of the
+                               part's samples farther than this (over the diagonal) from its
+                               nearest vertex (a branch the centre curve missed), the part is
+                               fitted from the box too and the fit covering more is kept
+                               (good fits: 0.015-0.03, a caster stem's post left bare: 0.14)
     seed : int                 sampling seed (results are deterministic)
     report_samples : int       surface samples per side for the quality report
     """
@@ -68,6 +73,7 @@ class RegistrationOptions:
     fold_free_restart: tuple = (30, 2.0, 0.05)
     sharp_edges: tuple = (45.0, 0.3)
     min_thickness: float = 4e-3
+    max_uncovered: float = 0.05
     seed: int = 0
     report_samples: int = 10000
 

@@ -11,6 +11,11 @@ from acapkit.geometry.sampling import sample_surface
 from acapkit.geometry.template import get_template
 from acapkit.registration.mesh import _face_normals, outward_normals
 
+#: A registration fits its part when no point of either surface lies farther than this
+#: from the other, over the part's diagonal (issue 31's target); beyond it the deformed box
+#: spans an opening or a hole of the part, or misses a piece of it.
+FIT_HAUSDORFF = 5e-2
+
 
 def quality_report(registered, target_vertices, target_faces, samples=10000, seed=0, box=None):
     """How well a registered template fits a part.
@@ -46,6 +51,9 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
       material (:func:`_inside_material`: the stem's top face inside the bar) are left
       out of the part's side. A part of one piece keeps every sample. The template's side
       measures against all the part's faces.
+
+      ``fits``: ``hausdorff`` at most :data:`FIT_HAUSDORFF`; ``fit_problem``: None where it
+      fits, else why not, with the part's openings and holes (:func:`fit_problem`).
     """
     t = get_template()
     diag = float(np.linalg.norm(np.ptp(target_vertices, axis=0)))
@@ -68,10 +76,11 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
     to_part = np.linalg.norm(np.ptp(registered, axis=0)) / diag  # round trips over the part's diagonal
     round_trip = acap_round_trip(registered) * to_part
     fits_round_trip = acap_round_trip(registered, encoding="reference") * to_part
+    hausdorff = float(max(d_ab.max(), d_ba.max()))
     return {
         "chamfer_mean": float(0.5 * (d_ab.mean() + d_ba.mean())),
         "chamfer_mean_sq": float(0.5 * ((d_ab**2).mean() + (d_ba**2).mean())),
-        "hausdorff": float(max(d_ab.max(), d_ba.max())),
+        "hausdorff": hausdorff,
         "inverted_triangles": int(inverted),
         "min_det": float(det.min()),
         "folded": bool(inverted > 0 or det.min() <= 0),
@@ -81,7 +90,62 @@ def quality_report(registered, target_vertices, target_faces, samples=10000, see
         "diagonal": diag,
         "samples": int(samples),
         "inside_samples": int(inside.sum()),
+        "fits": hausdorff <= FIT_HAUSDORFF,
+        "fit_problem": fit_problem(hausdorff, float(d_ab.max()), target_faces, len(target_vertices)),
     }
+
+
+def fit_problem(hausdorff, template_to_part, faces, count):
+    """Why one deformed box does not fit a part, a sentence, or None where it does.
+
+    Parameters
+    ----------
+    hausdorff : float          the report's Hausdorff distance over the diagonal
+    template_to_part : float   the template's side of it (the farthest template point from the part)
+    faces : (m, 3) int         the part's faces over ``count`` vertices
+
+    Returns
+    -------
+    str or None
+      Which side is far (the template spanning what the part leaves open, or part of the
+      part left bare) and the part's openings (boundary loops) and holes (the genus of its
+      closed pieces), the causes a closed box cannot follow.
+    """
+    if hausdorff <= FIT_HAUSDORFF:
+        return None
+    side = "the template spans an opening, a hole or a notch" if template_to_part >= hausdorff else (
+        "part of the part is left bare")  # fmt: skip
+    loops, genus = _openings_and_holes(faces, count)
+    return (f"Hausdorff {hausdorff:.3f} of the diagonal (over {FIT_HAUSDORFF:g}): {side}; the part has "
+            f"{loops} opening(s) (boundary loops) and closed pieces of genus {genus}")  # fmt: skip
+
+
+def _openings_and_holes(faces, count):
+    """``(loops, genus)``: the boundary loops of a mesh's faces (each face once, either
+    winding) and the summed genus of its closed pieces (those whose every edge has two
+    faces: ``(2 - V + E - F) / 2`` each)."""
+    faces = np.unique(np.sort(np.asarray(faces, dtype=np.int64), axis=1), axis=0)
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    edges, edge_of, use = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    edge_of = edge_of.ravel()
+    boundary = edges[use == 1]
+    loops = 0
+    if len(boundary):
+        ends, index = np.unique(boundary, return_inverse=True)
+        index = index.reshape(-1, 2)
+        graph = sp.coo_matrix((np.ones(len(boundary)), (index[:, 0], index[:, 1])), shape=(len(ends),) * 2)
+        loops = connected_components(graph, directed=False)[0]
+    rows = np.repeat(np.arange(len(faces)), 3)
+    incidence = sp.csr_matrix((np.ones(faces.size), (rows, faces.ravel())), shape=(len(faces), count))
+    pieces, piece = connected_components(incidence @ incidence.T, directed=False)
+    closed = np.ones(pieces, dtype=bool)
+    closed[np.tile(piece, 3)[use[edge_of] != 2]] = False  # an edge of one face, or of three or more
+    genus = 0
+    for k in np.flatnonzero(closed):
+        mine = piece == k
+        f = int(mine.sum())
+        genus += max(0, (2 - len(np.unique(faces[mine])) + f * 3 // 2 - f) // 2)
+    return int(loops), int(genus)
 
 
 def _pieces(faces, count):

@@ -44,7 +44,7 @@ class _SampleDistance:
 COVERAGE = 1.5
 
 
-def _start(samples, rotation, size, B, distance, ratio, reflex=lambda: False):
+def _start(samples, rotation, size, B, distance, ratio, reflex=lambda: False, coverage=COVERAGE):
     """The first level's placement: the template in the box, bent along the part, or
     following the part's profile.
 
@@ -64,7 +64,8 @@ def _start(samples, rotation, size, B, distance, ratio, reflex=lambda: False):
     the crowded rows' gradients kept a determinant of about 2e-3, which the bounded
     encoding's correction would turn inside out, so the L-corner's round trip came to
     5-7e-3 at five sampling seeds of eight (2.5e-3, the tolerance, at every one now); the
-    closer axis is a matter of 1-3% and changes with the seed.
+    closer axis is a matter of 1-3% and changes with the seed. ``coverage`` replaces
+    :data:`COVERAGE` (a part with open sheets: infinite, see ``fit.register``).
 
     Returns
     -------
@@ -86,7 +87,7 @@ def _start(samples, rotation, size, B, distance, ratio, reflex=lambda: False):
     bent_distance = distance(curved)
     if not bent_distance < ratio * box_distance:
         return placed, "box"
-    if distance.uncovered(curved) <= COVERAGE * box_uncovered:
+    if distance.uncovered(curved) <= coverage * box_uncovered:
         if reflex():
             profile = _closest_profile(
                 samples, rotation, size, distance, bent_distance, box_uncovered, True, sections=160, erode=1
@@ -308,9 +309,14 @@ def _unit(v):
     return v / max(float(np.linalg.norm(v)), 1e-300)
 
 
-def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005):
+def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005, on_box=0.01):
     """The box mapped onto a flat part's outline, as a placement function, or None where
-    the outline is not star-shaped from the box's centre (holes are spanned: :func:`_outer_loop`).
+    the outline is not star-shaped from the box's centre (holes are spanned: :func:`_outer_loop`)
+    or is the box's own rectangle: every outline edge within ``on_box`` of the box's
+    in-plane half sizes from its sides (a rectangular panel, a glass top: the map only
+    bends the thin template's rows towards the corners, which folded 21-25 faces of
+    PartNet-Mobility quads 6.6 and 4.2 times longer than wide; from the box they register
+    fold-free).
 
     In the plane, the box's rectangle is mapped onto the ellipse inscribed in it by the
     square-to-disc "elliptical grid" map ``(u sqrt(1 - v^2 / 2), v sqrt(1 - u^2 / 2))``
@@ -336,6 +342,8 @@ def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005):
         return None
     a, b = _outer_loop((a @ rotation)[:, plane], (b @ rotation)[:, plane])
     half = 0.5 * size[plane]
+    if _on_rectangle(a, half, on_box) and _on_rectangle(b, half, on_box) and _on_rectangle(0.5 * (a + b), half, on_box):
+        return None
     origin = np.zeros(2)
 
     def onto_outline(p):
@@ -363,6 +371,13 @@ def _radial_placement(vertices, faces, rotation, size, B, corner_push=0.005):
         return x @ rotation.T
 
     return place
+
+
+def _on_rectangle(points, half, tolerance):
+    """Whether every point ``(k, 2)`` lies within ``tolerance`` of the half sizes ``half``
+    ``(2,)`` from a side of the rectangle ``[-half, half]``."""
+    gap = np.min(np.abs(np.abs(points) - half) / np.maximum(half, 1e-300), axis=1)
+    return bool((gap <= tolerance).all())
 
 
 def _outer_loop(a, b):
