@@ -134,6 +134,7 @@ def _print_summary(s, out_dir):
         rows.append(("ACAP round trip / diag", f"mean {rt['mean']:.1e}  max {rt['max']:.1e}"))
     rows.append(("round trip over 5e-3", _listed(s.get("parts_over_round_trip_limit", []))))
     rows.append(("parts that fold", _listed(s.get("parts_folded", []))))
+    rows.append(("parts one box cannot fit", _listed(s.get("parts_not_fitted", []))))
     rows += [(f"time: {k}", f"{v:.1f} s") for k, v in s["stage_seconds"].items()]
     rows += [("time: write shards", f"{s['write_seconds']:.1f} s"), ("wall time", f"{s['wall_seconds']:.1f} s")]
     width = max(len(k) for k, _ in rows)

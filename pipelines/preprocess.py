@@ -394,6 +394,11 @@ def _summary(outcomes, rejections, wall, write_seconds):
             for o in outcomes for k, r in enumerate(o["registration"])
             if (r.get("acap_roundtrip_max") or 0.0) > ROUND_TRIP_LIMIT
         ],  # fmt: skip
+        "parts_not_fitted": [
+            {"shape_id": o["shape_id"], "part": k, "hausdorff": r.get("hausdorff"), "reason": r.get("fit_problem")}
+            for o in outcomes for k, r in enumerate(o["registration"])
+            if r.get("fits") is False
+        ],  # fmt: skip
         "stage_seconds": stage_seconds,
         "write_seconds": round(write_seconds, 3),
         "wall_seconds": round(wall, 3),

@@ -369,6 +369,19 @@ def test_preprocess_summary_flags_folded_parts_and_the_round_trip():
     assert s["parts_over_round_trip_limit"] == [{"shape_id": "a", "part": 1, "acap_roundtrip_max": 8e-3}]
 
 
+def test_preprocess_summary_names_the_parts_one_box_cannot_fit():
+    from pipelines.preprocess import _summary
+
+    good = {"method": "registration", "chamfer_mean": 1e-4, "inverted_triangles": 0, "folded": False, "fits": True,
+            "fit_problem": None, "hausdorff": 0.01}  # fmt: skip
+    open_box = dict(good, fits=False, hausdorff=0.1, fit_problem="the template spans an opening (1 opening(s))")
+    legacy = {k: v for k, v in good.items() if k not in ("fits", "fit_problem")}  # a report from before the check
+    outcomes = [{"shape_id": "a", "status": "ok", "registration": [good, open_box, legacy], "parts": 3, "timings": {}}]
+    s = _summary(outcomes, [], 1.0, 0.1)
+    assert s["parts_not_fitted"] == [{"shape_id": "a", "part": 1, "hausdorff": 0.1,
+                                      "reason": "the template spans an opening (1 opening(s))"}]  # fmt: skip
+
+
 def test_a_bent_part_registers_the_same_twice_in_one_process():
     # the bent start's Fiedler vector came from ARPACK's random start vector, which advances
     # from call to call: the second registration differed from the first by 1e-6
