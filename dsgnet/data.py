@@ -11,8 +11,12 @@ depth-``d+1`` range. The model then processes a batch level by level: one set of
 operations per depth instead of one per node.
 
 No model code lives here; only index bookkeeping and the checks that must fail before
-training starts (another template, an empty split, a parent with too many children,
-labels outside the semantics).
+training starts (another template, an empty split, a parent with more children than the
+model has child slots, labels outside the semantics).
+
+The label set and the child slots come from the shard set: the label set its manifest
+stores (``ShardSet.label_set``; the shipped one it names in older sets) and its
+``max_children`` (10 in older sets).
 """
 
 from dataclasses import dataclass
@@ -23,7 +27,6 @@ import torch
 from acapkit.errors import InputError
 from acapkit.geometry.template import get_template
 from acapkit.parts.relations import apply_symmetry
-from acapkit.parts.semantics import load_semantics
 from acapkit.parts.tree import MAX_CHILDREN
 from acapkit.shards import open_shards
 
@@ -34,7 +37,8 @@ SYMMETRIES = EDGE_TYPES[1:]
 
 @dataclass
 class Vocabulary:
-    """A category's labels as contiguous class indices, with who may be whose child.
+    """A category's labels as contiguous class indices, with who may be whose child and
+    how many children a parent may have.
 
     Attributes
     ----------
@@ -42,15 +46,18 @@ class Vocabulary:
     index : dict of str -> int
     allowed : (n, n) bool         allowed[p, c]: label c may be a child of label p
     leaf_kind : (n,) bool         the semantics mark the label as a leaf
+    max_children : int            the model's child slots: :func:`shape_item` refuses more
     """
 
     labels: list
     index: dict
     allowed: np.ndarray
     leaf_kind: np.ndarray
+    max_children: int = MAX_CHILDREN
 
     @classmethod
-    def from_semantics(cls, semantics):
+    def from_semantics(cls, semantics, max_children=MAX_CHILDREN):
+        """The vocabulary of a :class:`~acapkit.parts.semantics.Semantics`, ``max_children`` slots a parent."""
         labels = sorted(semantics.ids, key=semantics.ids.get)
         index = {label: i for i, label in enumerate(labels)}
         allowed = np.zeros((len(labels), len(labels)), dtype=bool)
@@ -59,7 +66,7 @@ class Vocabulary:
             if parent in index:
                 allowed[index[parent], i] = True
         leaf_kind = np.array([semantics.is_leaf(label) for label in labels])
-        return cls(labels, index, allowed, leaf_kind)
+        return cls(labels, index, allowed, leaf_kind, int(max_children))
 
     def __len__(self):
         return len(self.labels)
@@ -115,9 +122,13 @@ def symmetry_map(kind, params):
     return np.hstack([(image[1:] - image[0]).T, image[0][:, None]])
 
 
-def shape_item(rec, vocab, max_children=MAX_CHILDREN):
-    """A :class:`ShapeItem` from a shard record; raises InputError naming the shape."""
+def shape_item(rec, vocab, max_children=None):
+    """A :class:`ShapeItem` from a shard record; raises InputError naming the shape.
+
+    ``max_children`` defaults to the vocabulary's (the model's child slots).
+    """
     source = f"shape {rec.shape_id}"
+    max_children = vocab.max_children if max_children is None else max_children
     rows = []  # (node json, parent row, depth, rank, full label)
 
     def visit(node, parent, depth, rank, path):
@@ -197,13 +208,20 @@ class TreeDataset:
     split : str or None        "train", "val", "test", or None for all shapes
     vertices : bool            also read the registered vertices (the vertex loss needs them)
     cache : bool               keep items in memory after the first read
+    max_children : int or None the child slots of the model that reads it (``vocab.max_children``);
+                               None: the shard set's ``max_children``
+
+    Attributes
+    ----------
+    semantics : Semantics      the set's label set (``shards.label_set``)
+    vocab : Vocabulary
     """
 
-    def __init__(self, path, split="train", vertices=True, cache=True):
+    def __init__(self, path, split="train", vertices=True, cache=True, max_children=None):
         self.shards = open_shards(path, expect_template_sha256=get_template().sha256)
         self.path = str(path)
-        self.semantics = load_semantics(self.shards.semantics)
-        self.vocab = Vocabulary.from_semantics(self.semantics)
+        self.semantics = self.shards.label_set
+        self.vocab = Vocabulary.from_semantics(self.semantics, max_children or self.shards.max_children)
         self.ids = sorted(self.shards.ids) if split is None else sorted(self.shards.split(split))
         if not self.ids:
             raise InputError(self.path, f"the {split!r} split is empty: nothing to train on")

@@ -90,6 +90,8 @@ class Config:
     latent: int = 128
     part_hidden: int = 256
     part_channels: tuple = (8, 8)  # mesh convolution widths: on the template, on the half-size cube
+    # child slots per parent; dsgnet train takes the shards' max_children (each slot widens the
+    # child decoders' output layers: docs/dsgnet.md, "Child slots")
     max_children: int = 10
     iterations: int = 2
     edges: bool = True  # False: the paper's "without edges" ablation (no relations anywhere)

@@ -18,7 +18,6 @@ import torch
 from acapkit.errors import InputError
 from acapkit.geometry.template import get_template
 from acapkit.io.atomic import read_json
-from acapkit.parts.semantics import load_semantics
 from acapkit.shards import open_shards
 from dsgnet.data import Vocabulary, collate, shape_item
 from dsgnet.model import Config, DSGNet
@@ -36,8 +35,8 @@ class LoadedRun:
     ----------
     path : str               the run folder
     model : DSGNet           in eval mode, on ``device``
-    vocab : Vocabulary
-    semantics : Semantics    the category's (for label colours: semantic ids)
+    vocab : Vocabulary       the label head's classes and the model's child slots
+    semantics : Semantics    the shards' label set (for label colours: semantic ids)
     shards : ShardSet
     step : int               optimiser steps the checkpoint has seen
     info : dict              config.json
@@ -129,7 +128,12 @@ def load_run(path, shards=None, device="cpu"):
     ------
     InputError
       No such folder, no or unreadable ``config.json`` / ``checkpoint.pt``, missing
-      shards, shards with another template or label set.
+      shards, shards with another template or label set, or with parents of more
+      children than the model has child slots.
+
+    The label set is the shards' (``ShardSet.label_set``, as :class:`~dsgnet.data.TreeDataset`
+    reads it) and must give the checkpoint's labels; the child slots are the checkpoint
+    config's ``max_children``.
     """
     path = os.fspath(path)
     if not os.path.isdir(path):
@@ -149,11 +153,15 @@ def load_run(path, shards=None, device="cpu"):
     if not shard_path or not os.path.isdir(shard_path):
         raise InputError(path, f"its shards {shard_path} are missing; pass --shards with a copy of them")
     ds = open_shards(shard_path, expect_template_sha256=get_template().sha256)
-    semantics = load_semantics(ds.semantics)
-    vocab = Vocabulary.from_semantics(semantics)
+    config = Config.from_json(state["config"])
+    semantics = ds.label_set
+    vocab = Vocabulary.from_semantics(semantics, config.max_children)
     if state["labels"] != vocab.labels:
         raise InputError(ckpt, f"was trained on another label set than the shards {shard_path}")
-    model = DSGNet(len(vocab), vocab.allowed, Config.from_json(state["config"]), leaf_kind=vocab.leaf_kind).to(dev)
+    if ds.max_children > config.max_children:
+        raise InputError(ckpt, f"has {config.max_children} child slots, but the shards {shard_path} allow "
+                               f"{ds.max_children} children a parent")  # fmt: skip
+    model = DSGNet(len(vocab), vocab.allowed, config, leaf_kind=vocab.leaf_kind).to(dev)
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as exc:

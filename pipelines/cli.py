@@ -7,7 +7,11 @@ They join the `acapkit` command line through the ``acapkit.commands`` entry poin
 import click
 
 from acapkit.cli.progress import Progress
+from acapkit.cli.rejections import admit_hint
+from acapkit.cli.tree import MAX_CHILDREN_HELP, SEMANTICS_HELP
 from acapkit.errors import InputError
+from acapkit.parts.semantics import load_label_set
+from acapkit.parts.tree import MAX_CHILDREN
 from acapkit.shards import WriteError
 from pipelines import executors
 from pipelines.preprocess import SHARD_MB, preprocess
@@ -29,6 +33,11 @@ WRITE_FAILED = 74
 @click.option("--category", default=None, help="Label set (Chair, Table, StorageFurniture, Lamp, SynChair), and "
               "the shapes to write from a folder of several categories (the others are skipped) "
               "[default: guessed from each shape's root; a folder of several categories is refused].")
+@click.option("--semantics", "semantics_spec", metavar="FILE|NAME", default=None,
+              help=SEMANTICS_HELP + " Replaces --category (a shard set holds one category: shapes of "
+              "another root are skipped); the manifest stores the set's text.")
+@click.option("--max-children", default=MAX_CHILDREN, show_default=True, type=click.IntRange(min=1),
+              help=MAX_CHILDREN_HELP + " Stored in the manifest; `dsgnet train` sizes its model from it.")
 @click.option("--split", "split_paths", multiple=True, type=click.Path(exists=True),
               help="Train/val/test split to use: a JSON file {\"train\": [ids], \"val\": [...], \"test\": [...]}, "
               "an id list one id a line whose name starts with train, val or test (the authors' "
@@ -47,8 +56,8 @@ WRITE_FAILED = 74
               "training shapes but generalised worse in one SynChair run (docs/benchmarks.md). A correction "
               "costs 0.05-0.2 s a part.")
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
-def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, split_paths, shard_mb,
-                       repair, acap_encoding, quiet):
+def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler, category, semantics_spec,
+                       max_children, split_paths, shard_mb, repair, acap_encoding, quiet):
     """Turn PartNet-format shape folders into HDF5 shards for training.
 
     INPUT_DIR holds one folder per shape (result_after_merging.json or result.json plus
@@ -58,7 +67,9 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     every node's OBB, filter (with reasons), register the template onto every leaf (a
     leaf that already has the template's topology is taken as is), encode ACAP
     features, detect relations. Writes OUT/shard-*.h5, OUT/manifest.json,
-    OUT/rejections.jsonl and OUT/summary.json.
+    OUT/rejections.jsonl and OUT/summary.json. The summary says what would admit the
+    rejected shapes: --max-children N, or for labels outside the category's,
+    `acapkit semantics INPUT_DIR -o labels.txt`, then --semantics labels.txt.
 
     Every shape's result is cached under a hash of its files and the parameters, so a run
     stopped at any moment restarts where it was, and an unchanged re-run rewrites
@@ -71,6 +82,8 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     """
     if executor == "dask" and not scheduler:
         raise click.UsageError("--executor dask needs --scheduler ADDRESS")
+    if category and semantics_spec:
+        raise click.UsageError("give --category or --semantics, not both")
     if repair:
         from acapkit.extras import MissingExtra, require
 
@@ -81,7 +94,9 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     bars = []  # made once the shapes to process are known
     try:
         splits = read_splits(split_paths)
-        params = Params(category=category, repair=repair, acap_encoding=acap_encoding)
+        semantics = load_label_set(semantics_spec) if semantics_spec else None
+        params = Params(category=category, repair=repair, acap_encoding=acap_encoding, semantics=semantics,
+                        max_children=max_children)  # fmt: skip
         summary = preprocess(
             input_dir, out_dir, params, workers=workers, executor=executor, scheduler=scheduler,
             progress=lambda outcome: bars[0].advance(),
@@ -96,7 +111,7 @@ def preprocess_command(input_dir, out_dir, workers, resume, executor, scheduler,
     except OSError as exc:
         raise click.ClickException(f"{exc.filename or out_dir}: {exc.strerror}") from None
     if not quiet:
-        _print_summary(summary, out_dir)
+        _print_summary(summary, out_dir, input_dir)
     if summary["shapes_written"] == 0:
         removed = "; the previous run's shard set was removed" if summary.get("removed_previous_set") else ""
         raise click.ClickException(f"{input_dir}: no shape was accepted (see {out_dir}/rejections.jsonl){removed}")
@@ -116,14 +131,24 @@ def _listed(parts, shown=5):
     return f"{len(parts)}: {names}" + (f" and {len(parts) - shown} more" if len(parts) > shown else "")
 
 
-def _print_summary(s, out_dir):
+def _rejected_rows(s, input_dir):
+    """``rejected: CHECK`` rows: the shapes with that reason, and what would admit them."""
+    rows = []
+    for check, count in s.get("shapes_with_reason", s["shapes_rejected"]).items():
+        hint = admit_hint(check, s.get("rejected_most_children"), s.get("rejected_label_sets", ()), [input_dir])
+        value = f"{count} shape{'' if count == 1 else 's'}"
+        rows.append((f"rejected: {check}", f"{value} ({hint})" if hint else value))
+    return rows
+
+
+def _print_summary(s, out_dir, input_dir):
     rows = [
         ("shapes in", s["shapes_in"]),
         ("written", f"{s['shapes_written']} ({s['parts_written']} parts, {s['shards']} shards)"),
         ("from cache", s["shapes_from_cache"]),
     ]
     rows += [(f"skipped: {k}", v) for k, v in s.get("shapes_skipped", {}).items()]
-    rows += [(f"rejected: {k}", v) for k, v in s["shapes_rejected"].items()]
+    rows += _rejected_rows(s, input_dir)
     rows.append(("parts registered", f"{s['parts_registered']} (+{s['parts_template_topology']} template topology)"))
     if s["registration_chamfer_percentiles"]:
         p = s["registration_chamfer_percentiles"]

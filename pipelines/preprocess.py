@@ -27,7 +27,7 @@ from acapkit.errors import InputError
 from acapkit.geometry.template import get_template
 from acapkit.io.atomic import read_json
 from acapkit.parts.partnet import find_result_file, read_root_label
-from acapkit.parts.semantics import guess_category, load_semantics
+from acapkit.parts.semantics import Semantics, guess_category, load_semantics, semantics_name
 from pipelines import executors
 from pipelines.cache import content_key
 from pipelines.outlock import LOCK_FILE, output_lock
@@ -78,8 +78,9 @@ def plan_shapes(input_dir, category=None):
     Parameters
     ----------
     input_dir : str
-    category : str or None    keep the shapes whose root is this category's; None: all,
-                              which must then be of one category
+    category : str or Semantics or None
+      Keep the shapes whose root is this category's (or this label set's); None: all,
+      which must then be of one category
 
     Returns
     -------
@@ -101,7 +102,8 @@ def plan_shapes(input_dir, category=None):
             raise InputError(input_dir, f"holds shapes of {len(counts)} categories ({found}): pass --category to "
                                         "choose one (a shard set holds one category and its label set)")  # fmt: skip
         return folders, []
-    wanted = load_semantics(category).root
+    label_set = category if isinstance(category, Semantics) else load_semantics(category)
+    wanted, category = label_set.root, label_set.category
     keep = [f for f in folders if roots[f] in (wanted, None)]
     skipped = [(_shape_id(f), category_of(roots[f])) for f in folders if roots[f] not in (wanted, None)]
     if not keep:
@@ -224,7 +226,7 @@ def preprocess(input_dir, out_dir, params=None, workers=None, executor="local", 
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise InputError("--workers", f"must be at least 1, got {workers!r}")
     start = time.perf_counter()
-    folders, skipped = plan_shapes(input_dir, params.category)
+    folders, skipped = plan_shapes(input_dir, params.label_set)
     synchair = synchair_index(input_dir)
     if synchair and params.category is None:  # its root is "chair", which would guess Chair
         params = dataclasses.replace(params, category="SynChair")
@@ -305,10 +307,13 @@ def _run(folders, out_dir, params, synchair, splits, workers, executor, schedule
     manifest = None
     if accepted:
         category = params.category or Counter(o["category"] for o in accepted).most_common(1)[0][0]
+        label_set = params.semantics or load_semantics(category)
         writer = shards.ShardWriter(
             out_dir,
             category=category,
-            semantics=category,
+            semantics=semantics_name(label_set),
+            label_set=label_set,
+            max_children=params.max_children,
             template_sha256=get_template().sha256,
             stage_params=params.to_json(),
             shard_bytes=None if shard_mb is None else int(shard_mb * 2**20),
@@ -363,7 +368,11 @@ def _round_trip(parts):
 
 def _summary(outcomes, rejections, wall, write_seconds):
     reasons = Counter(r["check"] for r in rejections)
-    shapes_rejected = Counter(o["rejections"][0]["check"] for o in outcomes if o["status"] != "ok")
+    rejected = [o for o in outcomes if o["status"] != "ok"]
+    shapes_rejected = Counter(o["rejections"][0]["check"] for o in rejected)
+    with_reason = Counter(check for o in rejected for check in {r["check"] for r in o["rejections"]})
+    crowded = [o.get("most_children") for o in rejected if any(r["check"] == "too_many_children"
+                                                                for r in o["rejections"])]  # fmt: skip
     registered = [r for o in outcomes for r in o["registration"] if r.get("method") == "registration"]
     chamfer = np.array([r["chamfer_mean"] for r in registered]) if registered else np.zeros(0)
     stage_seconds = {s: round(sum(o["timings"].get(s, 0.0) for o in outcomes), 3) for s in STAGES}
@@ -373,6 +382,12 @@ def _summary(outcomes, rejections, wall, write_seconds):
         "shapes_written": sum(1 for o in outcomes if o["status"] == "ok"),
         "shapes_rejected": dict(sorted(shapes_rejected.items())),
         "rejection_reasons": dict(sorted(reasons.items())),
+        # what would admit them (the CLI's hints): shapes per reason, whichever came first
+        "shapes_with_reason": dict(sorted(with_reason.items())),
+        "rejected_most_children": max(crowded) if crowded and None not in crowded else None,
+        "rejected_label_sets": sorted({o.get("category") for o in rejected
+                                       if any(r["check"] == "unknown_label" for r in o["rejections"])},
+                                      key=lambda name: name or ""),  # fmt: skip
         "shapes_computed": computed,
         "shapes_from_cache": len(outcomes) - computed,
         "parts_written": sum(o["parts"] for o in outcomes if o["status"] == "ok"),

@@ -8,7 +8,7 @@ a finished shape is never redone and a killed run resumes where it stopped.
 
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -18,7 +18,8 @@ from acapkit.geometry import acap
 from acapkit.geometry.template import get_template
 from acapkit.parts.partnet import PartMeshError, read_partnet
 from acapkit.parts.relations import detect_relations
-from acapkit.parts.tree import MAX_CHILDREN, tree_to_structurenet, validate_tree
+from acapkit.parts.semantics import Semantics, format_semantics, is_shipped
+from acapkit.parts.tree import MAX_CHILDREN, tree_to_structurenet, validate_tree, walk
 from pipelines.cache import StageCache, content_key, folder_key
 
 #: Bumped whenever a stage changes what it computes: old cache entries then miss.
@@ -36,6 +37,10 @@ class Params:
     ----------
     category : str or None      label set to use (None: guessed from each root's name)
     max_children : int          parents with more children are filtered out
+    semantics : Semantics or None
+      A label set of one's own (``--semantics FILE``): its category becomes ``category``.
+      A shipped set is kept as its category's name only, so ``--semantics Table`` and
+      ``--category Table`` share their cache.
     registration : dict         :class:`acapkit.registration.RegistrationOptions` fields to override
     relation_samples : int      surface samples per part for relation detection
     repair : bool               clean and remesh each leaf before registering it
@@ -52,13 +57,31 @@ class Params:
     relation_samples: int = 2048
     repair: bool = False
     acap_encoding: str = "bounded"
+    semantics: Semantics = None
 
     def __post_init__(self):
         if self.acap_encoding not in ACAP_ENCODINGS:
             raise ValueError(f"acap_encoding must be one of {ACAP_ENCODINGS}, not {self.acap_encoding!r}")
+        if isinstance(self.max_children, bool) or not isinstance(self.max_children, int) or self.max_children < 1:
+            raise ValueError(f"max_children must be a positive integer, not {self.max_children!r}")
+        if self.semantics is not None:
+            if self.category not in (None, self.semantics.category):
+                raise ValueError(f"category {self.category!r} differs from the label set's {self.semantics.category!r}")
+            object.__setattr__(self, "category", self.semantics.category)  # frozen: set once, here
+            if is_shipped(self.semantics):
+                object.__setattr__(self, "semantics", None)
+
+    @property
+    def label_set(self):
+        """What :func:`acapkit.parts.tree.resolve_semantics` takes: the own set, the category, or None."""
+        return self.category if self.semantics is None else self.semantics
 
     def to_json(self):
-        return {"pipeline_version": PIPELINE_VERSION, **asdict(self)}
+        # without an own label set, the keys are those of earlier versions: their caches stay valid
+        own = {} if self.semantics is None else {"semantics": format_semantics(self.semantics)}
+        fields = asdict(replace(self, semantics=None))
+        del fields["semantics"]
+        return {"pipeline_version": PIPELINE_VERSION, **fields, **own}
 
 
 def process_shape(folder, params, cache_root):
@@ -98,7 +121,7 @@ def _compute(folder, shape_id, key, params, cache_root, shapes):
     timings = {}
     clock = time.perf_counter()
     try:
-        tree = read_partnet(folder, params.category)  # ingest + OBB of every node
+        tree = read_partnet(folder, params.label_set)  # ingest + OBB of every node
     except PartMeshError as exc:  # named by the part, so the line says which one
         return _store(shapes, key, _rejected(shape_id, key, "unreadable", exc.leaf, exc.detail, timings))
     except InputError as exc:
@@ -111,6 +134,9 @@ def _compute(folder, shape_id, key, params, cache_root, shapes):
     if problems:
         outcome = _rejected(shape_id, key, problems[0].check, problems[0].node, problems[0].reason, timings)
         outcome["rejections"] = [{"check": p.check, "node": p.node, "reason": p.reason} for p in problems]
+        # what would admit it: the child slots it needs, the label set it was checked against
+        outcome["most_children"] = max(len(node.children) for node, _ in walk(tree.root))
+        outcome["category"] = tree.semantics.category if tree.semantics else None
         return _store(shapes, key, outcome)
 
     nodes = tree.nodes()

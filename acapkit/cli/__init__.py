@@ -15,7 +15,7 @@ from importlib import metadata
 
 import click
 
-from acapkit.cli import geometry, register, shards, synchair, tree, view
+from acapkit.cli import geometry, register, semantics, shards, synchair, tree, view
 from acapkit.version import __version__
 
 #: Entry-point group through which other installed packages add commands.
@@ -50,5 +50,10 @@ def main():
     """
 
 
-for _command in (geometry.template, geometry.obb_command, geometry.encode, geometry.decode, register.register, shards.inspect, shards.export, shards.import_dsgnet_command, synchair.synchair_command, tree.tree, tree.tree_distance_command, view.view):
+_COMMANDS = (
+    geometry.template, geometry.obb_command, geometry.encode, geometry.decode, register.register, shards.inspect,
+    shards.export, shards.import_dsgnet_command, semantics.semantics_command, synchair.synchair_command, tree.tree,
+    tree.tree_distance_command, view.view,
+)  # fmt: skip
+for _command in _COMMANDS:
     main.add_command(_command)

@@ -3,7 +3,9 @@
 A semantics file has one line per label, ``<id> <full/path> <leaf|subcomponents>``; line
 1 is the root (``1 chair subcomponents``). Full labels are the '/'-joined labels from the
 root down (``chair/chair_back/back_surface``). The five sets DSG-Net uses (Chair, Table,
-StorageFurniture, Lamp and the synthetic SynChair) ship with the package.
+StorageFurniture, Lamp and the synthetic SynChair) ship with the package; a set of one's own
+is read from a file (:func:`read_semantics`) or built from the shapes themselves
+(:func:`semantics_from_trees`, written out with :func:`format_semantics`).
 """
 
 import functools
@@ -116,14 +118,87 @@ def load_semantics(category):
 
 
 def read_semantics(path, category=None):
-    """Semantics from a file of one's own; the category defaults to the file's stem."""
+    """Semantics from a file of one's own.
+
+    The category defaults to the shipped category whose root is the file's root (a file
+    whose line 1 is ``table`` is a Table label set, whatever its name: ``labels.txt``), else
+    to the file's stem (``Bench.txt`` with root ``bench``): shapes and shard sets of a
+    category are then named alike however the file is called.
+    """
     try:
         with open(path) as fh:
             text = fh.read()
     except OSError as exc:
         raise InputError(path, f"cannot read semantics ({exc.strerror})") from None
-    category = category or os.path.splitext(os.path.basename(path))[0]
-    return parse_semantics(text, category, source=os.fspath(path))
+    stem = os.path.splitext(os.path.basename(path))[0]
+    semantics = parse_semantics(text, category or stem, source=os.fspath(path))
+    if category is None:
+        category = _shipped_category(semantics.root) or stem
+        semantics = Semantics(category, semantics.ids, semantics.kinds)
+    return semantics
+
+
+def load_label_set(spec):
+    """A label set named on a command line: a semantics file, or a shipped category's name.
+
+    An existing file wins over a category of the same name.
+
+    Raises
+    ------
+    InputError
+      Neither a readable file nor a shipped category, or a file that does not parse.
+    """
+    if os.path.isfile(spec):
+        return read_semantics(spec)
+    if spec in CATEGORIES:
+        return load_semantics(spec)
+    if os.path.isdir(spec):
+        raise InputError(spec, "is a folder: give one semantics file (one category)")
+    raise InputError(spec, f"no such semantics file, nor a shipped category (known: {', '.join(CATEGORIES)})")
+
+
+def read_label_sets(folder):
+    """The semantics files of a folder (``*.txt``, as ``acapkit semantics -o FOLDER/`` writes
+    them), by root label: ``{"table": Semantics, ...}``.
+
+    Raises
+    ------
+    InputError
+      No ``.txt`` file there, a file that does not parse, or two files of one root.
+    """
+    folder = os.fspath(folder)
+    names = sorted(n for n in os.listdir(folder) if n.endswith(".txt") and not n.startswith("."))
+    if not names:
+        raise InputError(folder, "holds no semantics files (*.txt)")
+    by_root, files = {}, {}
+    for name in names:
+        semantics = read_semantics(os.path.join(folder, name))
+        if semantics.root in by_root:
+            raise InputError(folder, f"{files[semantics.root]} and {name} both have root {semantics.root!r}")
+        by_root[semantics.root], files[semantics.root] = semantics, name
+    return by_root
+
+
+def is_shipped(semantics):
+    """True when ``semantics`` is the shipped label set of its category, label for label."""
+    if semantics.category not in CATEGORIES:
+        return False
+    shipped = load_semantics(semantics.category)
+    return semantics.ids == shipped.ids and semantics.kinds == shipped.kinds
+
+
+def semantics_name(semantics):
+    """The label set's name in a shard manifest: the category for a shipped set, else
+    ``"<category> (custom)"``, which no shipped set has (a reader that knows only the
+    shipped sets refuses it instead of reading the ids with the wrong labels)."""
+    return semantics.category if is_shipped(semantics) else f"{semantics.category} (custom)"
+
+
+def _shipped_category(root_label):
+    try:
+        return guess_category(root_label)
+    except InputError:
+        return None
 
 
 def guess_category(root_label):
@@ -138,3 +213,75 @@ def guess_category(root_label):
         if load_semantics(category).root == root_label:
             return category
     raise InputError("category", f"no known category has root label {root_label!r} (known: {', '.join(CATEGORIES)})")
+
+
+# -- label sets from data ---------------------------------------------------------------
+
+
+def semantics_from_trees(trees, category=None, source="shapes"):
+    """The label set of the shapes given: every full label met.
+
+    Labels are numbered depth-first over the tree of labels, siblings in sorted order, so
+    the same labels give the same ids whatever the order of the shapes. A label is
+    ``leaf`` when no shape has a part below it, else ``subcomponents``.
+
+    Parameters
+    ----------
+    trees : iterable of dict or PartNode
+      Root nodes: PartNet hierarchy nodes (``name``, ``children``), StructureNet JSON nodes
+      (``label``, ``children``) or :class:`~acapkit.parts.tree.PartNode`.
+    category : str, optional
+      Default: the shipped category whose root the shapes have, else their root label.
+    source : str
+      What the trees are, for error messages.
+
+    Returns
+    -------
+    Semantics
+
+    Raises
+    ------
+    InputError
+      No trees, roots of several labels (named), or a label a semantics file cannot hold
+      (empty, or with spaces or '/').
+    """
+    parents, labels = set(), set()
+    for root in trees:
+        stack = [(root, "")]
+        while stack:
+            node, path = stack.pop()
+            label, children = _label_and_children(node)
+            if not label or label != "".join(label.split()) or "/" in label:
+                raise InputError(source, f"label {label!r} under {path or 'the root'} cannot be written in a "
+                                         "semantics file (empty, or with spaces or '/')")  # fmt: skip
+            full = f"{path}/{label}" if path else label
+            labels.add(full)
+            if children:
+                parents.add(full)
+            stack.extend((child, full) for child in children)
+    roots = sorted(label for label in labels if "/" not in label)
+    if not roots:
+        raise InputError(source, "no shapes")
+    if len(roots) > 1:
+        raise InputError(source, f"shapes of {len(roots)} roots ({', '.join(roots)}): a semantics file holds one "
+                                 "category")  # fmt: skip
+    ordered = sorted(labels, key=lambda label: label.split("/"))  # depth-first, siblings sorted
+    ids = {label: k for k, label in enumerate(ordered, start=1)}
+    kinds = {label: "subcomponents" if label in parents else "leaf" for label in ordered}
+    return Semantics(category or _shipped_category(roots[0]) or roots[0], ids, kinds)
+
+
+def _label_and_children(node):
+    if isinstance(node, dict):
+        label = node.get("name", node.get("label"))
+        children = node.get("children") or []
+        return (label if isinstance(label, str) else ""), [c for c in children if isinstance(c, dict)]
+    return node.label, node.children
+
+
+def format_semantics(semantics):
+    """The text of a semantics file: ``<id> <full/path> <leaf|subcomponents>`` per line, by id."""
+    return "".join(
+        f"{i} {label} {semantics.kinds[label]}\n"
+        for label, i in sorted(semantics.ids.items(), key=lambda item: item[1])
+    )

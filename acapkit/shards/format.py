@@ -15,6 +15,7 @@ import numpy as np
 from acapkit.errors import InputError
 from acapkit.geometry.template import N_VERTICES
 from acapkit.io.atomic import read_json
+from acapkit.parts.semantics import parse_semantics
 
 FORMAT = "acapkit-shards"
 FORMAT_VERSION = "1.0"
@@ -254,6 +255,14 @@ def _check_manifest_fields(manifest, source):
     split = manifest["split"]
     if not isinstance(split, dict) or not all(v in SPLITS for v in split.values()):
         raise InputError(source, f"split must map shape ids to one of {', '.join(SPLITS)}")
+    if "label_set" in manifest:  # optional (sets written before it name a shipped set)
+        try:
+            parse_semantics(manifest["label_set"] if isinstance(manifest["label_set"], str) else "", "label_set")
+        except InputError as exc:
+            raise InputError(source, f"label_set is not a semantics file's text ({exc.source}: {exc.reason})") from None
+    max_children = manifest.get("max_children", 1)
+    if isinstance(max_children, bool) or not isinstance(max_children, int) or max_children < 1:
+        raise InputError(source, f"max_children must be a positive integer, got {max_children!r}")
     if not isinstance(manifest["shards"], list):
         raise InputError(source, "shards must be a list")
     for k, entry in enumerate(manifest["shards"]):

@@ -12,6 +12,8 @@ import numpy as np
 
 from acapkit.errors import InputError
 from acapkit.io.atomic import read_json
+from acapkit.parts.semantics import load_semantics, parse_semantics
+from acapkit.parts.tree import MAX_CHILDREN
 from acapkit.shards.format import MANIFEST, SPLITS, ShapeRecord, _h5py, check_manifest
 from acapkit.shards.verify import mismatch
 
@@ -125,7 +127,23 @@ class ShardSet:
 
     @property
     def semantics(self):
+        """The label set's name (``"Chair"``; ``"Table (custom)"`` for one of one's own)."""
         return self.manifest.get("semantics")
+
+    @functools.cached_property
+    def label_set(self):
+        """The :class:`~acapkit.parts.semantics.Semantics` the semantic ids refer to: the
+        manifest's ``label_set`` text, or, in sets written before it, the shipped set
+        :attr:`semantics` names."""
+        text = self.manifest.get("label_set")
+        if text is None:
+            return load_semantics(self.semantics)
+        return parse_semantics(text, self.category or self.semantics, source=f"{self.folder}: label_set")
+
+    @property
+    def max_children(self):
+        """The most children a parent may have in this set (the manifest's; 10 in sets written before it)."""
+        return int(self.manifest.get("max_children", MAX_CHILDREN))
 
     def __len__(self):
         return len(self.ids)

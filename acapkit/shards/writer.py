@@ -19,6 +19,7 @@ import numpy as np
 from acapkit.errors import InputError
 from acapkit.geometry.template import N_VERTICES
 from acapkit.io.atomic import read_json, write_atomic
+from acapkit.parts.semantics import format_semantics
 from acapkit.shards.format import (
     CHANNELS,
     COMPRESSIONS,
@@ -67,6 +68,11 @@ class ShardWriter:
                                replaced only once the new one is complete)
     category : str             e.g. "Chair"
     semantics : str            name of the label set the semantic ids refer to
+    label_set : Semantics, optional   the label set itself: its text is stored in the
+                               manifest (``label_set``), so a reader needs no file; without
+                               it, readers take the shipped set named ``semantics``
+    max_children : int, optional      the most children a parent may have in these shapes
+                               (the child slots a model needs); without it readers take 10
     template_sha256 : str      ``get_template().sha256`` of the template the features use
     stage_params : dict        JSON parameters of the stages that made the records
     shapes_per_shard : int     at most this many shapes per file
@@ -83,7 +89,8 @@ class ShardWriter:
     """
 
     def __init__(self, out_dir, *, category, semantics, template_sha256, stage_params, shapes_per_shard=256,
-                 feature_dtype="float32", compression="none", buffer_bytes=1 << 30, shard_bytes=None):  # fmt: skip
+                 feature_dtype="float32", compression="none", buffer_bytes=1 << 30, shard_bytes=None,
+                 label_set=None, max_children=None):  # fmt: skip
         self.out_dir = os.fspath(out_dir)
         if feature_dtype not in FEATURE_DTYPES:
             raise InputError("feature_dtype", f"must be one of {', '.join(FEATURE_DTYPES)}, got {feature_dtype!r}")
@@ -106,6 +113,12 @@ class ShardWriter:
             "feature_dtype": feature_dtype,
             "compression": compression,
         }
+        if max_children is not None and (isinstance(max_children, bool) or not isinstance(max_children, int)
+                                         or max_children < 1):  # fmt: skip
+            raise InputError("max_children", f"must be a positive integer, got {max_children!r}")
+        # in the manifest only: the shard files stay as they were
+        self.label_set = None if label_set is None else format_semantics(label_set)
+        self.max_children = max_children
         self.stage_params = stage_params
         self.shapes_per_shard = int(shapes_per_shard)
         self.shard_bytes = shard_bytes
@@ -245,6 +258,8 @@ class ShardWriter:
             "parts": sum(s["parts"] for s in shards),
             "nodes": sum(s["nodes"] for s in shards),
             "split_counts": {name: counts.get(name, 0) for name in SPLITS},
+            **({} if self.label_set is None else {"label_set": self.label_set}),
+            **({} if self.max_children is None else {"max_children": self.max_children}),
             "stage_params": self.stage_params,
             "shards": shards,
             "split": split,

@@ -86,12 +86,15 @@ def info(device, quiet):
               help="Products of the part VAE's widest layers while training: bfloat16 (mixed precision, "
                    "float32 weights; 1.1-1.2x a step, a looser fit) or float32; auto: bfloat16 on CPUs with "
                    "bfloat16 arithmetic (AVX-512 BF16, AMX), float32 elsewhere. Evaluation is always float32.")
+@click.option("--max-children", type=click.IntRange(min=1), default=None,
+              help="Child slots per parent [default: the shards' max_children, 10 for sets written without "
+                   "it]; may raise it, not lower it. Each slot widens the child decoders (docs/dsgnet.md).")
 @deterministic_option
 @retain_freed_memory_option("train")
 @click.option("--quiet", "-q", is_flag=True, help="No progress and no summary.")
 def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, seed, device, resume, no_cycle, no_edges,
           cycle_after, part_vae_first, vertex_parts, checkpoint_every, eval_every, time_limit, cpu_time_limit, threads,
-          precision, deterministic, retain_freed_memory, quiet):
+          precision, max_children, deterministic, retain_freed_memory, quiet):
     """Train DSG-Net on the train split of SHARDS (from `acapkit preprocess`).
 
     Writes into OUT a checkpoint (every --checkpoint-every steps and at the end),
@@ -100,8 +103,13 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
     --resume ends exactly as an uninterrupted one. Several processes:
     `torchrun --nproc-per-node N dsgnet train ...` (gloo on CPU, NCCL on CUDA).
 
+    The label head and the child slots follow the shards: the label set their manifest
+    stores (`acapkit preprocess --semantics`) and its max_children (--max-children);
+    the checkpoint records both. A resumed run keeps its own.
+
     Checked before the first step: the shards' template and format version, a
-    non-empty split, at most 10 children per parent, labels inside the semantics.
+    non-empty split, no parent with more children than the child slots, labels inside
+    the semantics.
     """
     import torch
 
@@ -117,7 +125,11 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
                       vertex_parts=vertex_parts, checkpoint_every=checkpoint_every, eval_every=eval_every,
                       time_limit=60.0 * time_limit, cpu_time_limit=60.0 * cpu_time_limit, precision=precision,
                       deterministic=deterministic, retain_freed_memory=retain_freed_memory)
-    config = Config(cycle=not no_cycle, edges=not no_edges)
+    try:
+        slots = _child_slots(shards, max_children)
+    except InputError as exc:
+        raise click.ClickException(str(exc)) from None
+    config = Config(cycle=not no_cycle, edges=not no_edges, max_children=slots)
     init_distributed(device)
     try:
         run = Run(shards, out, options, config, resume=resume, log=(lambda _m: None) if quiet else click.echo)
@@ -130,6 +142,7 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
     if show:
         n_params = sum(p.numel() for p in run.model.parameters())
         click.echo(f"training on {len(run.data)} shapes of {shards} ({run.data.shards.category}), "
+                   f"{len(run.data.vocab)} labels, {run.model.config.max_children} child slots, "
                    f"{n_params / 1e6:.1f}M parameters, {run.world} process(es), device {device} "
                    f"({run.precision}); "
                    f"steps {run.step + 1}..{steps}")
@@ -150,6 +163,16 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
     progress.done()
     if show and records:
         _train_summary(records, out, time.perf_counter() - t0, run.step - first_step)
+
+
+def _child_slots(shards, asked):
+    """The model's child slots: the shards' ``max_children``, or ``asked`` when that is more."""
+    from acapkit.shards import open_shards
+
+    needed = open_shards(shards, verify=False).max_children  # the manifest only
+    if asked is not None and asked < needed:
+        raise click.UsageError(f"--max-children {asked} is below the {needed} children a parent may have in {shards}")
+    return needed if asked is None else asked
 
 
 def _train_summary(records, out, seconds, steps_run):
