@@ -371,8 +371,7 @@ def _summary(outcomes, rejections, wall, write_seconds):
     rejected = [o for o in outcomes if o["status"] != "ok"]
     shapes_rejected = Counter(o["rejections"][0]["check"] for o in rejected)
     with_reason = Counter(check for o in rejected for check in {r["check"] for r in o["rejections"]})
-    crowded = [o.get("most_children") for o in rejected if any(r["check"] == "too_many_children"
-                                                                for r in o["rejections"])]  # fmt: skip
+    crowded = [o.get("most_children") for o in rejected if "too_many_children" in {r["check"] for r in o["rejections"]}]
     registered = [r for o in outcomes for r in o["registration"] if r.get("method") == "registration"]
     chamfer = np.array([r["chamfer_mean"] for r in registered]) if registered else np.zeros(0)
     stage_seconds = {s: round(sum(o["timings"].get(s, 0.0) for o in outcomes), 3) for s in STAGES}
@@ -385,9 +384,10 @@ def _summary(outcomes, rejections, wall, write_seconds):
         # what would admit them (the CLI's hints): shapes per reason, whichever came first
         "shapes_with_reason": dict(sorted(with_reason.items())),
         "rejected_most_children": max(crowded) if crowded and None not in crowded else None,
-        "rejected_label_sets": sorted({o.get("category") for o in rejected
-                                       if any(r["check"] == "unknown_label" for r in o["rejections"])},
-                                      key=lambda name: name or ""),  # fmt: skip
+        "rejected_label_sets": sorted(
+            {o.get("category") for o in rejected if any(r["check"] == "unknown_label" for r in o["rejections"])},
+            key=lambda name: name or "",
+        ),
         "shapes_computed": computed,
         "shapes_from_cache": len(outcomes) - computed,
         "parts_written": sum(o["parts"] for o in outcomes if o["status"] == "ok"),

@@ -7,7 +7,6 @@ import shutil
 
 import pytest
 from click.testing import CliRunner
-from conftest import fixture_path
 from partnet_shapes import leaf
 from test_preprocess import template_chair
 
@@ -21,6 +20,7 @@ from acapkit.parts.semantics import (
     read_semantics,
     semantics_from_trees,
 )
+from conftest import fixture_path
 from pipelines.cli import preprocess_command
 
 SAMPLES = "/work/shared/partnet-samples"
@@ -41,6 +41,9 @@ def wide_chair(folder, bend=0.0):
     """A template-topology chair (no registration) whose leg base has 12 legs, one of them
     a ``caster``, a label outside the Chair set."""
     tree = template_chair(folder, bend)[0]
+    for node in _walk(tree):  # a seat of one template mesh: nothing to register
+        if node.get("objs") == ["new-6", "new-7"]:
+            node["objs"] = ["new-6"]
     base = tree["children"][2]["children"][0]
     legs = base["children"]
     base["children"] = [leaf(40 + k, "leg", legs[k % len(legs)]["objs"]) for k in range(LEGS - 1)]
@@ -48,6 +51,12 @@ def wide_chair(folder, bend=0.0):
     with open(os.path.join(folder, "result_after_merging.json"), "w") as fh:
         json.dump([tree], fh)
     return folder
+
+
+def _walk(node):
+    yield node
+    for child in node.get("children", []):
+        yield from _walk(child)
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +126,8 @@ def test_validate_says_which_option_admits_the_rejected(wide):
     shapes, labels = wide
     result = run("tree", "validate", shapes / "chair_0")
     assert result.exit_code == 1
-    assert f"too_many_children  1 shape (up to {LEGS} children: --max-children {LEGS} would admit them)" in result.stderr
+    admit = f"too_many_children  1 shape (up to {LEGS} children: --max-children {LEGS} would admit them)"
+    assert admit in result.stderr
     assert (f"unknown_label      1 shape (labels outside Chair: acapkit semantics {shapes / 'chair_0'} -o labels.txt, "
             "then --semantics labels.txt)") in result.stderr  # fmt: skip
     ok = run("tree", "validate", "--semantics", labels, "--max-children", LEGS, shapes / "chair_0")
@@ -136,7 +146,7 @@ def wide_shards(wide, tmp_path_factory):
     shapes, labels = wide
     out = tmp_path_factory.mktemp("wide_shards") / "shards"
     result = run(shapes, "--out", out, "--workers", 1, "--semantics", labels, "--max-children", 16,
-                 command=preprocess_command)  # fmt: skip
+                 "--acap-encoding", "reference", command=preprocess_command)  # fmt: skip
     assert result.exit_code == 0, result.output
     return out
 
@@ -155,7 +165,8 @@ def test_preprocess_records_the_label_set_and_max_children(wide, wide_shards):
 
 def test_preprocess_without_the_options_says_what_would_admit_them(wide, tmp_path):
     shapes, _ = wide
-    result = run(shapes, "--out", tmp_path / "out", "--workers", 1, command=preprocess_command)
+    result = run(shapes, "--out", tmp_path / "out", "--workers", 1, "--acap-encoding", "reference",
+                 command=preprocess_command)  # fmt: skip
     assert result.exit_code == 1  # no shape accepted
     assert f"4 shapes (up to {LEGS} children: --max-children {LEGS} would admit them)" in result.output
     assert f"4 shapes (labels outside Chair: acapkit semantics {shapes} -o labels.txt" in result.output
@@ -178,22 +189,48 @@ def test_older_sets_read_as_the_shipped_set_and_ten_children(wide_shards, tmp_pa
 
 def test_train_sizes_the_model_from_the_shards_and_load_run_reads_it_back(wide, wide_shards, tmp_path):
     from dsgnet.cli import main as dsgnet_main
+    from dsgnet.cli.train import _child_slots
     from dsgnet.data import TreeDataset
+    from dsgnet.model import Config
     from dsgnet.runs import load_run
+    from dsgnet.train.trainer import Options, Run
 
     _, labels = wide
     out = tmp_path / "run"
     refused = run("train", wide_shards, "--out", out, "--max-children", 8, command=dsgnet_main)
     assert refused.exit_code == 2 and "--max-children 8 is below the 16 children" in refused.output
-    args = ["--steps", 2, "--batch-size", 2, "--eval-every", 0, "--vertex-parts", 4, "--cycle-after", 1, "-q"]
-    result = run("train", wide_shards, "--out", out, *args, command=dsgnet_main)
-    assert result.exit_code == 0, result.output
+    assert _child_slots(str(wide_shards), None) == 16 and _child_slots(str(wide_shards), 20) == 20
+    # what `dsgnet train --steps 2` runs, with a narrow network (the CLI's is 50x the work)
+    config = Config(feat=32, hidden=32, latent=16, part_hidden=32, part_channels=(8, 4),
+                    max_children=_child_slots(str(wide_shards), None))  # fmt: skip
+    options = Options(steps=2, batch_size=2, eval_every=0, checkpoint_every=2, vertex_parts=4, cycle_after=1,
+                      split=None, deterministic=True, retain_freed_memory=True)  # fmt: skip
+    Run(str(wide_shards), out, options, config, log=lambda *_: None).train()
     loaded = load_run(out)
     assert loaded.model.config.max_children == 16
     assert loaded.vocab.labels == sorted(read_semantics(labels).ids, key=read_semantics(labels).ids.get)
     assert loaded.vocab.labels == TreeDataset(wide_shards, split=None).vocab.labels
     z_s, z_g = loaded.encode(["chair_0"])
     assert z_s.shape == (1, loaded.model.config.latent)
+    wider = tmp_path / "wider"
+    shutil.copytree(wide_shards, wider)
+    manifest = json.loads((wider / "manifest.json").read_text())
+    (wider / "manifest.json").write_text(json.dumps({**manifest, "max_children": 20}))
+    with pytest.raises(InputError, match="has 16 child slots, but the shards .* allow 20 children"):
+        load_run(out, shards=str(wider))
+
+
+def test_a_shipped_label_set_is_its_category():
+    from pipelines.stages import Params
+
+    assert Params(semantics=load_semantics("Table")) == Params(category="Table")
+    assert Params(semantics=load_semantics("Table")).to_json() == Params(category="Table").to_json()
+    assert "semantics" not in Params().to_json()  # the keys, and so the caches, of earlier runs
+    own = parse_semantics("1 table subcomponents\n2 table/top leaf\n", "Table")
+    assert Params(semantics=own).category == "Table"
+    assert Params(semantics=own).to_json()["semantics"] == "1 table subcomponents\n2 table/top leaf\n"
+    with pytest.raises(ValueError, match="differs from the label set's"):
+        Params(category="Chair", semantics=own)
 
 
 @pytest.mark.skipif(not os.path.isdir(SAMPLES), reason="the real PartNet samples are not here")

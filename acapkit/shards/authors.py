@@ -27,7 +27,7 @@ from acapkit.geometry import acap
 from acapkit.geometry.template import N_VERTICES, get_template
 from acapkit.io.atomic import read_json
 from acapkit.parts.semantics import load_semantics
-from acapkit.parts.tree import tree_from_structurenet, tree_to_structurenet, validate_tree
+from acapkit.parts.tree import MAX_CHILDREN, tree_from_structurenet, tree_to_structurenet, validate_tree
 from acapkit.shards.format import ShapeRecord
 from acapkit.shards.writer import ShardWriter
 
@@ -167,9 +167,10 @@ def import_dsgnet(input_dir, out_dir, category="Chair", split="hash", shapes_per
     semantics = load_semantics(category)
     ids = find_shapes(input_dir)
     params = {"importer": "dsgnet", "category": category, "split": split}
-    writer = ShardWriter(out_dir, category=category, semantics=category,
-                         template_sha256=get_template().sha256, stage_params={"import": params},
-                         shapes_per_shard=shapes_per_shard, feature_dtype=feature_dtype)  # fmt: skip
+    writer = ShardWriter(out_dir, category=category, semantics=category, label_set=semantics,
+                         max_children=MAX_CHILDREN, template_sha256=get_template().sha256,
+                         stage_params={"import": params}, shapes_per_shard=shapes_per_shard,
+                         feature_dtype=feature_dtype)  # fmt: skip
     skipped, splits = [], {}
     with writer:
         for sid in ids:

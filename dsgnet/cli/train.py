@@ -125,11 +125,7 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
                       vertex_parts=vertex_parts, checkpoint_every=checkpoint_every, eval_every=eval_every,
                       time_limit=60.0 * time_limit, cpu_time_limit=60.0 * cpu_time_limit, precision=precision,
                       deterministic=deterministic, retain_freed_memory=retain_freed_memory)
-    try:
-        slots = _child_slots(shards, max_children)
-    except InputError as exc:
-        raise click.ClickException(str(exc)) from None
-    config = Config(cycle=not no_cycle, edges=not no_edges, max_children=slots)
+    config = Config(cycle=not no_cycle, edges=not no_edges, max_children=_child_slots(shards, max_children))
     init_distributed(device)
     try:
         run = Run(shards, out, options, config, resume=resume, log=(lambda _m: None) if quiet else click.echo)
@@ -167,9 +163,14 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
 
 def _child_slots(shards, asked):
     """The model's child slots: the shards' ``max_children``, or ``asked`` when that is more."""
+    from acapkit.errors import InputError
+    from acapkit.parts.tree import MAX_CHILDREN
     from acapkit.shards import open_shards
 
-    needed = open_shards(shards, verify=False).max_children  # the manifest only
+    try:
+        needed = open_shards(shards, verify=False).max_children  # the manifest only
+    except InputError:  # the run says why, as for any other shards it cannot read
+        return MAX_CHILDREN if asked is None else asked
     if asked is not None and asked < needed:
         raise click.UsageError(f"--max-children {asked} is below the {needed} children a parent may have in {shards}")
     return needed if asked is None else asked
