@@ -344,6 +344,8 @@ def test_cli_flags_reach_the_options(tmp_path, monkeypatch, flags, expected):
     def fake_demo(out_dir, **kwargs):
         seen["demo"] = (kwargs["deterministic"], kwargs["retain_freed_memory"])
 
+    import dsgnet.demo  # noqa: F401  (imported first, it binds the real Run: later tests run the real demo)
+
     monkeypatch.setattr("dsgnet.train.trainer.Run", fake_run)
     monkeypatch.setattr("dsgnet.demo.run_demo", fake_demo)
     retains = _count_retains(monkeypatch)
