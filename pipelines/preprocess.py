@@ -8,7 +8,7 @@ to ``rejections.jsonl`` with their reasons; ``summary.json`` holds the run's fig
 A shard set holds one category and its label set, so an input folder of several
 categories needs a chosen one (:func:`plan_shapes`); the others are skipped by their
 root's name, without reading their meshes. One run at a time writes an output folder
-(:func:`pipelines.outlock.output_lock`).
+(:func:`acapkit.io.locks.output_lock`).
 """
 
 import dataclasses
@@ -26,11 +26,11 @@ from acapkit import shards
 from acapkit.errors import InputError
 from acapkit.geometry.template import get_template
 from acapkit.io.atomic import read_json
+from acapkit.io.locks import LOCK_FILE, output_lock
 from acapkit.parts.partnet import find_result_file, read_root_label
 from acapkit.parts.semantics import guess_category, load_semantics
 from pipelines import executors
 from pipelines.cache import content_key
-from pipelines.outlock import LOCK_FILE, output_lock
 from pipelines.stages import STAGES, Params, load_record, process_shape
 
 CACHE_DIR = ".cache"

@@ -38,7 +38,7 @@ RANKS = {
     "acapkit.registration": 4, "acapkit.parts": 4, "acapkit.metrics": 4, "acapkit.render": 4,
     "acapkit.shards": 5, "acapkit.datasets": 5,
     "acapkit.api": 6, "acapkit.demo": 6, "acapkit.cli": 7, "acapkit": 8, "acapkit.__main__": 9,
-    "pipelines.cache": 10, "pipelines.executors": 10, "pipelines.outlock": 10, "pipelines.splits": 10,
+    "pipelines.cache": 10, "pipelines.executors": 10, "pipelines.splits": 10,
     "pipelines.stages": 11, "pipelines.preprocess": 12,
     "pipelines.quickstart": 13, "pipelines.cli": 14, "pipelines": 15, "pipelines.__main__": 15,
     "dsgnet.nn": 20, "dsgnet.data": 20, "dsgnet.losses": 21, "dsgnet.model": 22, "dsgnet.recursive": 23,

@@ -13,9 +13,9 @@ import pytest
 from click.testing import CliRunner
 
 from acapkit.errors import InputError
+from acapkit.io.locks import output_lock
 from acapkit.parts.partnet import PartMeshError, read_partnet, read_shape
 from pipelines.cli import preprocess_command
-from pipelines.outlock import output_lock
 from pipelines.preprocess import plan_shapes, preprocess
 from pipelines.splits import read_splits
 from pipelines.stages import Params, process_shape
@@ -151,7 +151,7 @@ def test_split_lists(tmp_path):
 
 HOLDER = """
 import sys, time
-from pipelines.outlock import output_lock
+from acapkit.io.locks import output_lock
 with output_lock(sys.argv[1]):
     print("locked", flush=True)
     time.sleep(60)
