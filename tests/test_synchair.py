@@ -1,6 +1,7 @@
 import json
 import math
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from PIL import Image
 from acapkit.cli import main
 from acapkit.datasets import synchair as sc
 from acapkit.datasets.synchair.geometry import _tessellation
+from acapkit.errors import InputError
 from acapkit.geometry import acap
 from acapkit.geometry import deformations as deform
 from acapkit.geometry.proximity import points_to_mesh_distance
@@ -111,6 +113,57 @@ def test_split_is_3_to_1_balanced_and_seeded():
         assert (test.sum(axis=1) == 50).all()  # every structure: 150 train, 50 test
         assert set(test.sum(axis=0)) <= {13, 14}  # every geometry: 40 or 41 train structures
     assert any(sc.split_of(s, g, 0) != sc.split_of(s, g, 5) for s, g in shapes[:100])
+
+
+def test_geometry_split_holds_out_whole_geometries_70_10_20():
+    for seed in (0, 5):
+        split = np.array([[sc.split_of(s, g, seed, "geometry") for g in range(200)] for s in range(54)])
+        assert (split == split[0]).all()  # every structure: the same geometry ids in each split
+        for name, fraction in (("train", 0.7), ("val", 0.1), ("test", 0.2)):
+            assert ((split == name).sum(axis=1) == fraction * 200).all(), name
+            for block in range(20):  # and in every block of ten geometry ids
+                assert (split[0, 10 * block : 10 * block + 10] == name).sum() == fraction * 10
+        test = split == "test"
+        a_rows, b_cols = np.nonzero(test)
+        # every test pair (A, B): the shape (structure of A, geometry of B) is a test shape
+        assert test[np.ix_(np.unique(a_rows), np.unique(b_cols))].all()
+        assert not ((split == "val")[:, test[0]]).any()  # a held-out geometry is in one split
+    assert sc.split_of(3, 7, 0) == sc.split_of(3, 7, 0, "shape")  # the default is today's split
+    assert [sc.split_of(0, g, 0, "geometry") for g in range(200)] != [sc.split_of(0, g, 5, "geometry")
+                                                                     for g in range(200)]  # fmt: skip
+    with pytest.raises(InputError, match="--split"):
+        sc.split_of(0, 0, 0, "structure")
+
+
+def test_cli_split_geometry_is_written_into_the_index_and_carried_into_the_shards(tmp_path):
+    from acapkit.shards import open_shards
+    from pipelines.preprocess import preprocess
+    from pipelines.stages import Params
+
+    out = tmp_path / "geometry"
+    result = CliRunner().invoke(main, ["synchair", "--out", str(out), "--structures", "0,21", "--variations", "10",
+                                       "--split", "geometry"])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert "train/val/test  14 / 2 / 4" in result.stdout
+    index = json.loads((out / sc.INDEX_FILE).read_text())
+    assert index["split_rule"].startswith("geometry: per block of 10 geometry ids 7 train / 1 val / 2 test")
+    assert all(e["split"] == sc.geometry_split(e["geometry"]) for e in index["shapes"])
+    shape = CliRunner().invoke(main, ["synchair", "--out", str(tmp_path / "shape"), "--structures", "0,21",
+                                      "--variations", "10", "-q", "--split", "shape"])  # fmt: skip
+    default = CliRunner().invoke(main, ["synchair", "--out", str(tmp_path / "default"), "--structures", "0,21",
+                                        "--variations", "10", "-q"])  # fmt: skip
+    assert shape.exit_code == default.exit_code == 0
+    assert (tmp_path / "shape" / sc.INDEX_FILE).read_bytes() == (tmp_path / "default" / sc.INDEX_FILE).read_bytes()
+    # one shape of each split through the preprocess: the shards keep SynChair's own split, val included
+    keep = {next(e["id"] for e in index["shapes"] if e["split"] == name and e["structure"] == 0): name
+            for name in ("train", "val", "test")}  # fmt: skip
+    for entry in index["shapes"]:
+        if entry["id"] not in keep:
+            shutil.rmtree(out / entry["id"])
+    params = Params(registration={"report_samples": 2000, "samples": 8000}, relation_samples=512)
+    preprocess(str(out), str(tmp_path / "shards"), params, workers=2, log=lambda *_: None)
+    shards = open_shards(str(tmp_path / "shards"))
+    assert {name: shards.split(name) for name in ("train", "val", "test")} == {n: [i] for i, n in keep.items()}
 
 
 def test_subset_index_agrees_with_the_full_set(small_set):

@@ -27,6 +27,16 @@ from acapkit.errors import InputError
 @click.option("--limit", default=None, type=int, help="Write only the first N shapes (by structure, then geometry).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seeds the geometry parameters and the split.")
 @click.option(
+    "--split",
+    "split_rule",
+    default="shape",
+    show_default=True,
+    type=click.Choice(synchair.SPLIT_RULES),
+    help="shape: 3:1 train/test over the shapes, every structure and geometry seen in training; geometry: "
+    "70 / 10 / 20 % of the geometry ids train / val / test, the same for every structure, so the mix of "
+    "two test shapes is a test shape no model saw.",
+)
+@click.option(
     "--remesh",
     is_flag=True,
     help="Build every part on another tessellation (3458 vertices) instead of the template: the same "
@@ -46,14 +56,14 @@ from acapkit.errors import InputError
     help="Processes (the output does not depend on it).",
 )
 @click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
-def synchair_command(out_dir, structures, variations, limit, seed, remesh, preview, workers, quiet):
+def synchair_command(out_dir, structures, variations, limit, seed, split_rule, remesh, preview, workers, quiet):
     """Generate SynChair: 54 chair structures x N geometric variations, PartNet format.
 
     Writes into OUT one folder per shape, `s{structure:02d}_g{geometry:04d}/` with
     `result_after_merging.json` and `objs/` (each part the 5402-vertex template box
     deformed: an exact ground-truth registration), the mesh pool `.meshes/` the OBJ files
     are hard links to, and `synchair.json` (structures, parameters, per-shape ids and the
-    seeded 3:1 train/test split). The same arguments give byte-identical files. All
+    seeded split, --split). The same arguments give byte-identical files. All
     10,800 shapes take about a minute on 2 cores and 2.8 GB of disk; a preview of all 54
     structures adds about half a minute.
     """
@@ -62,7 +72,8 @@ def synchair_command(out_dir, structures, variations, limit, seed, remesh, previ
         total = len(synchair.plan_shapes(ids, variations, limit))
         progress = Progress(total, quiet, label="shapes")
         summary = synchair.generate(out_dir, ids, variations, limit, seed, remesh, workers,
-                                    lambda done, total: progress.advance(done - progress.count))  # fmt: skip
+                                    lambda done, total: progress.advance(done - progress.count),
+                                    split=split_rule)  # fmt: skip
         progress.done()
         grid = None
         if preview:
@@ -88,7 +99,9 @@ def _print_summary(out_dir, summary, preview, grid):
     )
     linked = summary["objs"] - summary["copied"]
     rows = [
-        ("train / test", f"{summary['train']} / {summary['test']}"),
+        ("train/val/test", f"{summary['train']} / {summary['val']} / {summary['test']}")
+        if summary["val"]
+        else ("train / test", f"{summary['train']} / {summary['test']}"),
         ("unique meshes", f"{summary['meshes']} in {os.path.join(out_dir, synchair.POOL_DIR)}"),
         ("part files", f"{summary['objs']} ({linked} hard links, {summary['copied']} copies)"),
         ("bytes written", f"{summary['bytes'] / 1e6:.1f} MB"),
@@ -98,4 +111,3 @@ def _print_summary(out_dir, summary, preview, grid):
         rows.append(("preview", f"{preview} ({grid[0]} rows x {grid[1]} columns, {grid[2]:.1f} s)"))
     for name, value in rows:
         click.echo(f"  {name:<15} {value}")
-

@@ -38,8 +38,17 @@ FORMAT_VERSION = 1
 #: Variations in the paper's set; shapes = 54 x 200 = 10,800, split 8100 / 2700.
 N_VARIATIONS = 200
 
-#: One shape in this many is in the test split (3:1).
+#: One shape in this many is in the test split (3:1) of the ``shape`` rule.
 TEST_EVERY = 4
+
+#: How :func:`split_of` splits: ``shape`` (3:1 over the shapes, each structure and geometry
+#: seen in training) or ``geometry`` (whole geometry ids held out, the same for every structure).
+SPLIT_RULES = ("shape", "geometry")
+
+#: The ``geometry`` rule: in every block of this many consecutive geometry ids, a seeded
+#: choice of how many are train, val and test (70 / 10 / 20 %).
+GEOMETRY_BLOCK = 10
+GEOMETRY_SPLIT = (("train", 7), ("val", 1), ("test", 2))
 
 INDEX_FILE = "synchair.json"
 POOL_DIR = ".meshes"
@@ -59,18 +68,51 @@ def _block_keys(seed, block):
     return np.random.default_rng([int(seed), 2, int(block)]).permutation(TEST_EVERY)
 
 
-def split_of(structure_id, geometry_id, seed=0):
-    """``"train"`` or ``"test"`` for shape ``(s, g)``.
+def split_of(structure_id, geometry_id, seed=0, rule="shape"):
+    """``"train"``, ``"val"`` or ``"test"`` for shape ``(s, g)`` under ``rule`` (:data:`SPLIT_RULES`).
 
-    Test iff ``(a_s + b_g) % 4 == 0``, with ``a`` a seeded permutation of the structures
-    and ``b`` a seeded permutation of ``0..3`` in every block of four consecutive
-    geometry ids. Every structure has exactly one test shape per block (50 of 200), every
-    geometry 13 or 14 test structures of 54, and each shape's split does not depend on
-    which others are generated.
+    ``shape``: test iff ``(a_s + b_g) % 4 == 0``, with ``a`` a seeded permutation of the
+    structures and ``b`` a seeded permutation of ``0..3`` in every block of four
+    consecutive geometry ids. Every structure has exactly one test shape per block (50 of
+    200), every geometry 13 or 14 test structures of 54; no val shapes.
+
+    ``geometry``: the geometry id alone decides (:func:`geometry_split`), so every structure
+    has the same train, val and test geometries, and the mix of two test shapes (the
+    structure of one, the geometry of the other) is a test shape.
+
+    Either way a shape's split does not depend on which others are generated.
     """
+    if rule == "geometry":
+        return geometry_split(geometry_id, seed)
+    if rule != "shape":
+        raise InputError("--split", f"is {rule!r}; choose one of {', '.join(SPLIT_RULES)}")
     g = int(geometry_id)
     key = _structure_keys(seed)[int(structure_id)] + _block_keys(seed, g // TEST_EVERY)[g % TEST_EVERY]
     return "test" if key % TEST_EVERY == 0 else "train"
+
+
+@functools.lru_cache(maxsize=4096)
+def _geometry_block(seed, block):
+    """The splits of the geometry ids ``10 block .. 10 block + 9``, a seeded order of 7 train, 1 val, 2 test."""
+    names = [name for name, count in GEOMETRY_SPLIT for _ in range(count)]
+    order = np.random.default_rng([int(seed), 3, int(block)]).permutation(GEOMETRY_BLOCK)
+    return tuple(names[k] for k in order)
+
+
+def geometry_split(geometry_id, seed=0):
+    """The ``geometry`` rule's split of a geometry id: in every block of ten consecutive ids,
+    seven train, one val and two test, seeded."""
+    g = int(geometry_id)
+    return _geometry_block(seed, g // GEOMETRY_BLOCK)[g % GEOMETRY_BLOCK]
+
+
+def split_rule_text(rule):
+    """How ``rule`` splits, in words (``synchair.json``'s ``split_rule``)."""
+    if rule == "geometry":
+        counts = " / ".join(f"{count} {name}" for name, count in GEOMETRY_SPLIT)
+        return (f"geometry: per block of {GEOMETRY_BLOCK} geometry ids {counts}, the same for every structure "
+                "(seeded; see docs/synchair.md)")  # fmt: skip
+    return f"test iff (a[structure] + b[geometry]) % {TEST_EVERY} == 0 (seeded; see docs/synchair.md)"
 
 
 def shape_id(structure_id, geometry_id):
@@ -208,7 +250,7 @@ def check_writable(out):
 
 
 def generate(out, structures=None, variations=N_VARIATIONS, limit=None, seed=0, remesh=False, workers=1,
-             progress=None):  # fmt: skip
+             progress=None, split="shape"):  # fmt: skip
     """Write SynChair shapes into ``out``.
 
     Parameters
@@ -221,11 +263,12 @@ def generate(out, structures=None, variations=N_VARIATIONS, limit=None, seed=0, 
     remesh : bool                  build parts on :func:`remesh_tessellation` instead of the template
     workers : int                  processes; the output does not depend on it
     progress : callable, optional  ``progress(shapes_done, shapes_total)`` after each geometry
+    split : str                    the split rule, ``shape`` or ``geometry`` (:func:`split_of`)
 
     Returns
     -------
     dict   counts (shapes, structures, geometries, meshes: unique part meshes, objs: OBJ
-           files in shape folders, train, test), bytes written, copied (OBJ files copied
+           files in shape folders, train, val, test), bytes written, copied (OBJ files copied
            because hard links failed), seconds
     """
     start = time.perf_counter()
@@ -233,6 +276,8 @@ def generate(out, structures=None, variations=N_VARIATIONS, limit=None, seed=0, 
     if seed < 0:
         raise InputError("--seed", f"must be >= 0, got {seed}")
     shapes = plan_shapes(structures, variations, limit)
+    if split not in SPLIT_RULES:
+        raise InputError("--split", f"is {split!r}; choose one of {', '.join(SPLIT_RULES)}")
     out = os.fspath(out)
     check_writable(out)
     by_geometry = {}
@@ -247,7 +292,7 @@ def generate(out, structures=None, variations=N_VARIATIONS, limit=None, seed=0, 
         done += int(result[0])
         if progress is not None:
             progress(done, len(shapes))
-    index = index_data(shapes, seed, variations, limit, remesh, structures)
+    index = index_data(shapes, seed, variations, limit, remesh, structures, split)
     data = (json.dumps(index, indent=1) + "\n").encode()
     write_atomic(os.path.join(out, INDEX_FILE), lambda fh: fh.write(data), mode="wb")
     splits = [entry["split"] for entry in index["shapes"]]
@@ -258,6 +303,7 @@ def generate(out, structures=None, variations=N_VARIATIONS, limit=None, seed=0, 
         "meshes": int(totals[1]),
         "objs": int(totals[2]),
         "train": splits.count("train"),
+        "val": splits.count("val"),
         "test": splits.count("test"),
         "bytes": int(totals[3]) + len(data),
         "copied": int(totals[4]),
@@ -280,8 +326,8 @@ def _map_tasks(job, tasks, workers):
         yield from pool.imap_unordered(_run_task, tasks)
 
 
-def index_data(shapes, seed=0, variations=N_VARIATIONS, limit=None, remesh=False, structures=None):
-    """The contents of ``synchair.json`` for a list of shapes ``[(s, g)]``.
+def index_data(shapes, seed=0, variations=N_VARIATIONS, limit=None, remesh=False, structures=None, split="shape"):
+    """The contents of ``synchair.json`` for a list of shapes ``[(s, g)]``, split by rule ``split``.
 
     Returns
     -------
@@ -295,7 +341,7 @@ def index_data(shapes, seed=0, variations=N_VARIATIONS, limit=None, remesh=False
     for s, g in shapes:
         if g not in parameters:
             parameters[g] = geometry_parameters(g, seed)
-        entries.append({"id": shape_id(s, g), "structure": s, "geometry": g, "split": split_of(s, g, seed),
+        entries.append({"id": shape_id(s, g), "structure": s, "geometry": g, "split": split_of(s, g, seed, split),
                         "parameters": parameters[g]})  # fmt: skip
     return {
         "format": "synchair",
@@ -314,7 +360,7 @@ def index_data(shapes, seed=0, variations=N_VARIATIONS, limit=None, remesh=False
             "vertices": len(tessellation.unit),
             "faces": len(tessellation.faces),
         },  # fmt: skip
-        "split_rule": f"test iff (a[structure] + b[geometry]) % {TEST_EVERY} == 0 (seeded; see docs/synchair.md)",
+        "split_rule": split_rule_text(split),
         "parameters": [
             {"name": p.name, "low": p.low, "high": p.high, "unit": p.unit, "description": p.description}
             for p in PARAMETERS
