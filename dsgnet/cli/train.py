@@ -102,6 +102,8 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
 
     Checked before the first step: the shards' template and format version, a
     non-empty split, at most 10 children per parent, labels inside the semantics.
+    One run per OUT: while a run holds OUT/.lock, another stops with one line and
+    exit code 1, as for any of these checks.
     """
     import torch
 
@@ -119,7 +121,7 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
                       deterministic=deterministic, retain_freed_memory=retain_freed_memory)
     config = Config(cycle=not no_cycle, edges=not no_edges)
     init_distributed(device)
-    try:
+    try:  # holds OUT's lock until the end of run.train() (FolderLocked, an InputError, when another run does)
         run = Run(shards, out, options, config, resume=resume, log=(lambda _m: None) if quiet else click.echo)
     except InputError as exc:
         raise click.ClickException(str(exc)) from None

@@ -9,6 +9,8 @@ A run folder holds:
 - ``loss.png``        the loss curve and the held-out reconstruction error
 - ``tensorboard/``    the same records as TensorBoard events, with a reconstruction picture
   at each evaluation (:mod:`dsgnet.train.tensorboard`; only with the ``[tensorboard]`` extra)
+- ``.lock``           held while a run writes the folder (:func:`acapkit.io.locks.output_lock`):
+  one run per folder
 
 Batches are a pure function of the seed and the step (each epoch a seeded permutation),
 and so is each shape's sampling noise (seeded by seed, step and shape), so a run stopped
@@ -40,6 +42,7 @@ import torch
 
 from acapkit.errors import InputError
 from acapkit.io.atomic import write_atomic
+from acapkit.io.locks import output_lock
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
 from dsgnet.nn import native_bfloat16
@@ -135,14 +138,22 @@ class Run:
     config : Config or None     network config (ignored when resuming: the checkpoint's)
     resume : bool               continue from ``out/checkpoint.pt`` when it exists
     log : callable or None      one line of text per message (rank 0 only); None: this module's logger, at INFO
+    lock : bool                 hold ``out/.lock`` (:func:`acapkit.io.locks.output_lock`) from here until
+                                :meth:`close` (or the end of a ``with`` block, or of :meth:`train`), so a
+                                second run into ``out`` is refused; False: the caller guards the folder
+
+    Raises
+    ------
+    acapkit.io.locks.FolderLocked
+      Another process (or another open Run) holds ``out``'s lock.
     """
 
     #: Read and collate the next step's shapes during a step (:meth:`step_inputs`).
     prefetch = True
 
-    def __init__(self, shards, out, options, config=None, resume=False, log=None):
+    def __init__(self, shards, out, options, config=None, resume=False, log=None, lock=True):
         self.options, self.out = options, str(out)
-        self._pool = self._ahead = None
+        self._pool = self._ahead = self._lock = None
         self.rank, self.world = _dist_info()
         if options.deterministic:
             torch.use_deterministic_algorithms(True)  # sorted, not atomic, accumulation: repeatable runs
@@ -162,7 +173,17 @@ class Run:
         if options.batch_size % self.world:
             raise InputError("--batch-size", f"{options.batch_size} does not split over {self.world} processes")
         os.makedirs(self.out, exist_ok=True)
-        path = os.path.join(self.out, CHECKPOINT)
+        self._wants_lock = lock
+        self._hold_lock()
+        try:
+            self._open(config, resume)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, config, resume):
+        """Resume from ``out``'s checkpoint, or build the network and start ``out``'s files."""
+        options, path = self.options, os.path.join(self.out, CHECKPOINT)
         if resume and os.path.exists(path):
             self._load(path)
         else:
@@ -181,6 +202,34 @@ class Run:
         if self.world > 1:  # every process starts from rank 0's parameters
             for p in self.model.parameters():
                 torch.distributed.broadcast(p.data, 0)
+
+    # -- the folder's lock ---------------------------------------------------------------
+
+    def _hold_lock(self):
+        """Take ``out``'s lock on rank 0 (the folder's one writer), when asked and not held yet;
+        every rank stops if another process holds it."""
+        error = None
+        if self._wants_lock and self._lock is None and self.rank == 0:
+            held = output_lock(self.out, holder="dsgnet train")
+            try:
+                held.__enter__()
+                self._lock = held
+            except InputError as exc:
+                error = exc
+        if _agree(error is not None, self.world):
+            raise error if error is not None else InputError(self.out, "another dsgnet train is writing this folder")
+
+    def close(self):
+        """Release ``out``'s lock (a no-op when not held); :meth:`train` takes it again."""
+        held, self._lock = self._lock, None
+        if held is not None:
+            held.__exit__(None, None, None)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
     # -- state ------------------------------------------------------------------------
 
@@ -332,6 +381,15 @@ class Run:
                 "eval_vertex_rms": torch.sqrt(v).item()}  # fmt: skip
 
     def train(self, progress=None):
+        """Step to ``options.steps`` (or the time limit); returns every record of ``metrics.jsonl``.
+        Holds ``out``'s lock while it runs (when the Run was made with ``lock``) and releases it at the end."""
+        self._hold_lock()
+        try:
+            return self._train(progress)
+        finally:
+            self.close()
+
+    def _train(self, progress):
         o = self.options
         metrics = open(os.path.join(self.out, METRICS), "a") if self.rank == 0 else None
         board = tensorboard.open_board(self) if self.rank == 0 else None  # RUN/tensorboard/, if installed
