@@ -97,7 +97,7 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
     Writes into OUT a checkpoint (every --checkpoint-every steps and at the end),
     config.json, metrics.jsonl (one JSON line per step with `loss` and every term) and
     loss.png. The same seed gives the same run; a run stopped and restarted with
-    --resume ends exactly as an uninterrupted one. Several processes:
+    --resume logs every step as an uninterrupted one. Several processes:
     `torchrun --nproc-per-node N dsgnet train ...` (gloo on CPU, NCCL on CUDA).
 
     Checked before the first step: the shards' template and format version, a

@@ -24,6 +24,9 @@ FORMAT = "dsgnet-checkpoint-1"
 #: What a checkpoint needs for inference, and for resuming training.
 KEYS = ("model", "config", "labels")
 RESUME_KEYS = KEYS + ("optimizer", "scheduler", "step")
+#: Also written for resuming, read where present: a checkpoint from before them resumes
+#: with the calibrated code statistics and a fresh random state (close, not exact).
+RESUME_EXTRAS = ("running_statistics", "rng")
 
 
 def save(path, state):

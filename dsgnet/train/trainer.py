@@ -2,7 +2,7 @@
 
 A run folder holds:
 
-- ``checkpoint.pt``   model, optimiser, scheduler and step (written atomically)
+- ``checkpoint.pt``   model, optimiser, scheduler, step and the rest of the resume state (written atomically)
 - ``config.json``     the network config, the options and the shard set it trained on
 - ``metrics.jsonl``   one JSON object per step: ``step``, ``loss``, every loss term, ``lr``,
   ``seconds``, ``shapes_per_s``; every ``eval_every`` steps also ``eval_*`` keys
@@ -13,10 +13,13 @@ A run folder holds:
   one run per folder
 
 Batches are a pure function of the seed and the step (each epoch a seeded permutation),
-and so is each shape's sampling noise (seeded by seed, step and shape), so a run stopped
-after any checkpoint and resumed continues with the very batches, noise and optimiser
-state the uninterrupted run would have had, and a run over several processes sees the
-same noise as one process.
+and so is each shape's sampling noise (seeded by seed, step and shape), so a run over
+several processes sees the same noise as one process. The checkpoint holds the rest of
+what a step depends on (the weights with their slot history, Adam's moments, the
+schedule's position, torch's random state, the codes' running statistics as training had
+them), and writing it changes none of them; a resumed process gives the stepped
+parameters zeroed gradients, as an uninterrupted one has them. So a run stopped after any
+checkpoint and resumed logs every step as the uninterrupted run does.
 
 The run changes process-wide settings only when its options ask:
 ``Options.deterministic`` (torch's deterministic algorithms, for bit-for-bit repeatable
@@ -45,7 +48,7 @@ from acapkit.io.atomic import write_atomic
 from acapkit.io.locks import output_lock
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
-from dsgnet.nn import native_bfloat16
+from dsgnet.nn import LatentNorm, native_bfloat16
 from dsgnet.train import allocator as memory
 from dsgnet.train import checkpoint, tensorboard
 
@@ -249,9 +252,14 @@ class Run:
         self.config = Config.from_json(state["config"])
         self.model = self._build_model()
         self.model.load_state_dict(state["model"])
+        if "running_statistics" in state:  # the running averages training had, not the calibrated ones
+            _set_running_statistics(self.model, state["running_statistics"])
         self._make_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
+        _zero_gradients_of_stepped(self.optimizer)
         self.scheduler.load_state_dict(state["scheduler"])
+        if "rng" in state:
+            _set_rng_state(state["rng"], self.device)
         self.step = state["step"]
         if self.rank == 0:
             _truncate_metrics(os.path.join(self.out, METRICS), self.step)
@@ -288,14 +296,26 @@ class Run:
         return list(range(n)) if n <= size else sorted(np.random.default_rng(self.options.seed).permutation(n)[:size])
 
     def save(self):
+        """Write ``checkpoint.pt``: the model with exact code statistics (:meth:`calibrate`) for
+        inference, and what resuming needs to go on as if never stopped: the optimiser, the
+        schedule, the step, torch's random state and the running statistics training had.
+
+        Saving leaves the training state as it was, so a run checkpointed often trains like
+        one checkpointed rarely.
+        """
         if self.rank != 0:
             return
+        running = _running_statistics(self.model)
         self.calibrate()
         state = {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                  "scheduler": self.scheduler.state_dict(), "step": self.step,
                  "config": self.config.to_json(), "labels": self.data.vocab.labels,
-                 "template_sha256": self.data.shards.template_sha256}  # fmt: skip
-        checkpoint.save(os.path.join(self.out, CHECKPOINT), state)  # atomic, with its sha256
+                 "template_sha256": self.data.shards.template_sha256,
+                 "running_statistics": running, "rng": _rng_state(self.device)}  # fmt: skip
+        try:
+            checkpoint.save(os.path.join(self.out, CHECKPOINT), state)  # atomic, with its sha256
+        finally:
+            _set_running_statistics(self.model, running)  # the calibration is the checkpoint's, not training's
 
     # -- steps ------------------------------------------------------------------------
 
@@ -426,6 +446,53 @@ class Run:
         if self.rank == 0:
             plot_metrics(os.path.join(self.out, METRICS), os.path.join(self.out, "loss.png"))
         return read_metrics(os.path.join(self.out, METRICS))
+
+
+# -- state between steps --------------------------------------------------------------------
+
+
+def _running_statistics(model):
+    """Copies of every :class:`~dsgnet.nn.LatentNorm`'s running mean and variance, ``{name: (latent,)}``."""
+    return {f"{name}.{key}": getattr(module, key).detach().clone()
+            for name, module in model.named_modules() if isinstance(module, LatentNorm)
+            for key in ("running_mean", "running_var")}  # fmt: skip
+
+
+def _set_running_statistics(model, stats):
+    """Put back what :func:`_running_statistics` copied."""
+    buffers = dict(model.named_buffers())
+    with torch.no_grad():
+        for name, value in stats.items():
+            buffers[name].copy_(value)
+
+
+def _zero_gradients_of_stepped(optimizer):
+    """Zero gradients for the parameters the optimiser has stepped, as an uninterrupted run has them.
+
+    Steps zero the gradients and keep them (``zero_grad(set_to_none=False)``), so there a
+    parameter that once had a gradient still has one in a step that gives it none, and
+    Adam moves it on its moments; a resumed process starts without gradients, and Adam
+    would skip it.
+    """
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            if p.grad is None and optimizer.state.get(p):
+                p.grad = torch.zeros_like(p)
+
+
+def _rng_state(device):
+    """torch's random state: the CPU generator's and, on CUDA, the device's (nothing draws
+    from them after the initial weights today; a layer that does would still resume exactly)."""
+    state = {"cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state, device):
+    torch.set_rng_state(state["cpu"].cpu())
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
 
 
 # -- distributed ----------------------------------------------------------------------------
