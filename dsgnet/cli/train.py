@@ -100,7 +100,7 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
     Writes into OUT a checkpoint (every --checkpoint-every steps and at the end),
     config.json, metrics.jsonl (one JSON line per step with `loss` and every term) and
     loss.png. The same seed gives the same run; a run stopped and restarted with
-    --resume ends exactly as an uninterrupted one. Several processes:
+    --resume logs every step as an uninterrupted one. Several processes:
     `torchrun --nproc-per-node N dsgnet train ...` (gloo on CPU, NCCL on CUDA).
 
     The label head and the child slots follow the shards: the label set their manifest
@@ -109,7 +109,8 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
 
     Checked before the first step: the shards' template and format version, a
     non-empty split, no parent with more children than the child slots, labels inside
-    the semantics.
+    the semantics. One run per OUT: while a run holds OUT/.lock, another stops with one
+    line and exit code 1, as for any of these checks.
     """
     import torch
 
@@ -127,7 +128,7 @@ def train(shards, out, steps, batch_size, lr, lr_decay_epochs, weight_decay, see
                       deterministic=deterministic, retain_freed_memory=retain_freed_memory)
     config = Config(cycle=not no_cycle, edges=not no_edges, max_children=_child_slots(shards, max_children))
     init_distributed(device)
-    try:
+    try:  # holds OUT's lock until the end of run.train() (FolderLocked, an InputError, when another run does)
         run = Run(shards, out, options, config, resume=resume, log=(lambda _m: None) if quiet else click.echo)
     except InputError as exc:
         raise click.ClickException(str(exc)) from None

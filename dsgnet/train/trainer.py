@@ -2,19 +2,24 @@
 
 A run folder holds:
 
-- ``checkpoint.pt``   model, optimiser, scheduler and step (written atomically)
+- ``checkpoint.pt``   model, optimiser, scheduler, step and the rest of the resume state (written atomically)
 - ``config.json``     the network config, the options and the shard set it trained on
 - ``metrics.jsonl``   one JSON object per step: ``step``, ``loss``, every loss term, ``lr``,
   ``seconds``, ``shapes_per_s``; every ``eval_every`` steps also ``eval_*`` keys
 - ``loss.png``        the loss curve and the held-out reconstruction error
 - ``tensorboard/``    the same records as TensorBoard events, with a reconstruction picture
   at each evaluation (:mod:`dsgnet.train.tensorboard`; only with the ``[tensorboard]`` extra)
+- ``.lock``           held while a run writes the folder (:func:`acapkit.io.locks.output_lock`):
+  one run per folder
 
 Batches are a pure function of the seed and the step (each epoch a seeded permutation),
-and so is each shape's sampling noise (seeded by seed, step and shape), so a run stopped
-after any checkpoint and resumed continues with the very batches, noise and optimiser
-state the uninterrupted run would have had, and a run over several processes sees the
-same noise as one process.
+and so is each shape's sampling noise (seeded by seed, step and shape), so a run over
+several processes sees the same noise as one process. The checkpoint holds the rest of
+what a step depends on (the weights with their slot history, Adam's moments, the
+schedule's position, torch's random state, the codes' running statistics as training had
+them), and writing it changes none of them; a resumed process gives the stepped
+parameters zeroed gradients, as an uninterrupted one has them. So a run stopped after any
+checkpoint and resumed logs every step as the uninterrupted run does.
 
 The run changes process-wide settings only when its options ask:
 ``Options.deterministic`` (torch's deterministic algorithms, for bit-for-bit repeatable
@@ -40,9 +45,10 @@ import torch
 
 from acapkit.errors import InputError
 from acapkit.io.atomic import write_atomic
+from acapkit.io.locks import output_lock
 from dsgnet.data import TreeDataset, collate, shape_item
 from dsgnet.model import Config, DSGNet
-from dsgnet.nn import native_bfloat16
+from dsgnet.nn import LatentNorm, native_bfloat16
 from dsgnet.train import allocator as memory
 from dsgnet.train import checkpoint, tensorboard
 
@@ -135,14 +141,22 @@ class Run:
     config : Config or None     network config (ignored when resuming: the checkpoint's)
     resume : bool               continue from ``out/checkpoint.pt`` when it exists
     log : callable or None      one line of text per message (rank 0 only); None: this module's logger, at INFO
+    lock : bool                 hold ``out/.lock`` (:func:`acapkit.io.locks.output_lock`) from here until
+                                :meth:`close` (or the end of a ``with`` block, or of :meth:`train`), so a
+                                second run into ``out`` is refused; False: the caller guards the folder
+
+    Raises
+    ------
+    acapkit.io.locks.FolderLocked
+      Another process (or another open Run) holds ``out``'s lock.
     """
 
     #: Read and collate the next step's shapes during a step (:meth:`step_inputs`).
     prefetch = True
 
-    def __init__(self, shards, out, options, config=None, resume=False, log=None):
+    def __init__(self, shards, out, options, config=None, resume=False, log=None, lock=True):
         self.options, self.out = options, str(out)
-        self._pool = self._ahead = None
+        self._pool = self._ahead = self._lock = None
         self.rank, self.world = _dist_info()
         if options.deterministic:
             torch.use_deterministic_algorithms(True)  # sorted, not atomic, accumulation: repeatable runs
@@ -162,7 +176,17 @@ class Run:
         if options.batch_size % self.world:
             raise InputError("--batch-size", f"{options.batch_size} does not split over {self.world} processes")
         os.makedirs(self.out, exist_ok=True)
-        path = os.path.join(self.out, CHECKPOINT)
+        self._wants_lock = lock
+        self._hold_lock()
+        try:
+            self._open(config, resume)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, config, resume):
+        """Resume from ``out``'s checkpoint, or build the network and start ``out``'s files."""
+        options, path = self.options, os.path.join(self.out, CHECKPOINT)
         if resume and os.path.exists(path):
             self._load(path)
         else:
@@ -182,6 +206,34 @@ class Run:
             for p in self.model.parameters():
                 torch.distributed.broadcast(p.data, 0)
 
+    # -- the folder's lock ---------------------------------------------------------------
+
+    def _hold_lock(self):
+        """Take ``out``'s lock on rank 0 (the folder's one writer), when asked and not held yet;
+        every rank stops if another process holds it."""
+        error = None
+        if self._wants_lock and self._lock is None and self.rank == 0:
+            held = output_lock(self.out, holder="dsgnet train")
+            try:
+                held.__enter__()
+                self._lock = held
+            except InputError as exc:
+                error = exc
+        if _agree(error is not None, self.world):
+            raise error if error is not None else InputError(self.out, "another dsgnet train is writing this folder")
+
+    def close(self):
+        """Release ``out``'s lock (a no-op when not held); :meth:`train` takes it again."""
+        held, self._lock = self._lock, None
+        if held is not None:
+            held.__exit__(None, None, None)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
     # -- state ------------------------------------------------------------------------
 
     def _write_config(self):
@@ -200,9 +252,14 @@ class Run:
         self.config = Config.from_json(state["config"])
         self.model = self._build_model()
         self.model.load_state_dict(state["model"])
+        if "running_statistics" in state:  # the running averages training had, not the calibrated ones
+            _set_running_statistics(self.model, state["running_statistics"])
         self._make_optimizer()
         self.optimizer.load_state_dict(state["optimizer"])
+        _zero_gradients_of_stepped(self.optimizer)
         self.scheduler.load_state_dict(state["scheduler"])
+        if "rng" in state:
+            _set_rng_state(state["rng"], self.device)
         self.step = state["step"]
         if self.rank == 0:
             _truncate_metrics(os.path.join(self.out, METRICS), self.step)
@@ -239,14 +296,26 @@ class Run:
         return list(range(n)) if n <= size else sorted(np.random.default_rng(self.options.seed).permutation(n)[:size])
 
     def save(self):
+        """Write ``checkpoint.pt``: the model with exact code statistics (:meth:`calibrate`) for
+        inference, and what resuming needs to go on as if never stopped: the optimiser, the
+        schedule, the step, torch's random state and the running statistics training had.
+
+        Saving leaves the training state as it was, so a run checkpointed often trains like
+        one checkpointed rarely.
+        """
         if self.rank != 0:
             return
+        running = _running_statistics(self.model)
         self.calibrate()
         state = {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                  "scheduler": self.scheduler.state_dict(), "step": self.step,
                  "config": self.config.to_json(), "labels": self.data.vocab.labels,
-                 "template_sha256": self.data.shards.template_sha256}  # fmt: skip
-        checkpoint.save(os.path.join(self.out, CHECKPOINT), state)  # atomic, with its sha256
+                 "template_sha256": self.data.shards.template_sha256,
+                 "running_statistics": running, "rng": _rng_state(self.device)}  # fmt: skip
+        try:
+            checkpoint.save(os.path.join(self.out, CHECKPOINT), state)  # atomic, with its sha256
+        finally:
+            _set_running_statistics(self.model, running)  # the calibration is the checkpoint's, not training's
 
     # -- steps ------------------------------------------------------------------------
 
@@ -332,6 +401,15 @@ class Run:
                 "eval_vertex_rms": torch.sqrt(v).item()}  # fmt: skip
 
     def train(self, progress=None):
+        """Step to ``options.steps`` (or the time limit); returns every record of ``metrics.jsonl``.
+        Holds ``out``'s lock while it runs (when the Run was made with ``lock``) and releases it at the end."""
+        self._hold_lock()
+        try:
+            return self._train(progress)
+        finally:
+            self.close()
+
+    def _train(self, progress):
         o = self.options
         metrics = open(os.path.join(self.out, METRICS), "a") if self.rank == 0 else None
         board = tensorboard.open_board(self) if self.rank == 0 else None  # RUN/tensorboard/, if installed
@@ -368,6 +446,53 @@ class Run:
         if self.rank == 0:
             plot_metrics(os.path.join(self.out, METRICS), os.path.join(self.out, "loss.png"))
         return read_metrics(os.path.join(self.out, METRICS))
+
+
+# -- state between steps --------------------------------------------------------------------
+
+
+def _running_statistics(model):
+    """Copies of every :class:`~dsgnet.nn.LatentNorm`'s running mean and variance, ``{name: (latent,)}``."""
+    return {f"{name}.{key}": getattr(module, key).detach().clone()
+            for name, module in model.named_modules() if isinstance(module, LatentNorm)
+            for key in ("running_mean", "running_var")}  # fmt: skip
+
+
+def _set_running_statistics(model, stats):
+    """Put back what :func:`_running_statistics` copied."""
+    buffers = dict(model.named_buffers())
+    with torch.no_grad():
+        for name, value in stats.items():
+            buffers[name].copy_(value)
+
+
+def _zero_gradients_of_stepped(optimizer):
+    """Zero gradients for the parameters the optimiser has stepped, as an uninterrupted run has them.
+
+    Steps zero the gradients and keep them (``zero_grad(set_to_none=False)``), so there a
+    parameter that once had a gradient still has one in a step that gives it none, and
+    Adam moves it on its moments; a resumed process starts without gradients, and Adam
+    would skip it.
+    """
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            if p.grad is None and optimizer.state.get(p):
+                p.grad = torch.zeros_like(p)
+
+
+def _rng_state(device):
+    """torch's random state: the CPU generator's and, on CUDA, the device's (nothing draws
+    from them after the initial weights today; a layer that does would still resume exactly)."""
+    state = {"cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state, device):
+    torch.set_rng_state(state["cpu"].cpu())
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
 
 
 # -- distributed ----------------------------------------------------------------------------
