@@ -244,3 +244,15 @@ def test_real_samples_are_all_admitted_with_their_own_label_sets(tmp_path):
                  *(os.path.join(SAMPLES, i) for i in ids))  # fmt: skip
     assert result.exit_code == 0, result.output
     assert f"{len(ids)} shapes: {len(ids)} accepted, 0 rejected" in result.stderr
+
+
+def test_a_library_run_sizes_its_slots_from_the_shards(wide_shards, tmp_path):
+    from dsgnet.model import Config
+    from dsgnet.train.trainer import Options, Run
+
+    options = Options(steps=1, batch_size=2, eval_every=0, vertex_parts=4, split=None)
+    run = Run(str(wide_shards), tmp_path / "default", options, log=lambda *_: None)  # config=None
+    assert run.config.max_children == 16
+    run.close()
+    with pytest.raises(InputError, match="allow 16 children a parent; the config has 8 child slots"):
+        Run(str(wide_shards), tmp_path / "narrow", options, Config(max_children=8), log=lambda *_: None)

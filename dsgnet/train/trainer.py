@@ -194,7 +194,11 @@ class Run:
                 raise InputError(self.out, "holds a run already; pass --resume to continue it or choose another --out")
             torch.manual_seed(options.seed)  # the initial weights
             mean, std = self.data.feature_stats(seed=options.seed)
-            self.config = config or Config()
+            wanted = self.data.vocab.max_children  # the shards' families (their manifest's max_children)
+            self.config = config or Config(max_children=max(Config.max_children, wanted))
+            if self.config.max_children < wanted:
+                raise InputError(self.out, f"the shards allow {wanted} children a parent; the config has "
+                                           f"{self.config.max_children} child slots")
             self.model = self._build_model(mean, std)
             self._make_optimizer()
             self.step = 0
