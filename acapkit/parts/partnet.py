@@ -44,11 +44,7 @@ class PartMeshError(MeshReadError):
 
 def find_mesh_folder(folder):
     """The mesh folder of a shape folder (the first of :data:`MESH_FOLDERS` there), or None."""
-    for name in MESH_FOLDERS:
-        path = os.path.join(folder, name)
-        if os.path.isdir(path):
-            return path
-    return None
+    return _first_of(folder, MESH_FOLDERS, os.path.isdir)
 
 
 def read_root_label(folder):
@@ -69,11 +65,12 @@ def read_root_label(folder):
 
 def find_result_file(folder):
     """The hierarchy file of a shape folder, or None when it has neither."""
-    for name in RESULT_FILES:
-        path = os.path.join(folder, name)
-        if os.path.isfile(path):
-            return path
-    return None
+    return _first_of(folder, RESULT_FILES, os.path.isfile)
+
+
+def _first_of(folder, names, exists):
+    """``folder/name`` for the first of ``names`` that ``exists(path)``, or None."""
+    return next((p for p in (os.path.join(folder, n) for n in names) if exists(p)), None)
 
 
 def read_partnet(folder, semantics=None, result_file=None):
