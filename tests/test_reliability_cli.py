@@ -117,3 +117,15 @@ def test_encode_of_a_part_collapsed_to_a_point_is_refused(tmp_path):
     out = tmp_path / "f.npy"
     line = error_line(invoke(main, "encode", part, "-o", out))
     assert "point.obj: is collapsed to one point (1 2 3)" in line and not out.exists()
+
+
+def test_the_command_lines_show_the_library_warnings_once(capsys):
+    import logging
+
+    from acapkit.cli import logs
+
+    logs.install()
+    logs.install()  # every command's group callback installs it: still one handler
+    logging.getLogger("pipelines.preprocess").warning("%s: cannot lock the output folder", "OUT")
+    logging.getLogger("dsgnet.train").info("not shown: below warning")
+    assert capsys.readouterr().err == "warning: OUT: cannot lock the output folder\n"

@@ -15,7 +15,7 @@ from importlib import metadata
 
 import click
 
-from acapkit.cli import geometry, importer, register, semantics, shards, synchair, tree, view
+from acapkit.cli import geometry, importer, logs, register, semantics, shards, synchair, tree, view
 from acapkit.version import __version__
 
 #: Entry-point group through which other installed packages add commands.
@@ -48,6 +48,7 @@ def main():
     Every command accepts --quiet; errors are one line naming the input and the reason,
     with a non-zero exit code.
     """
+    logs.install()
 
 
 for _command in (

@@ -2,6 +2,7 @@
 
 import click
 
+from acapkit.cli import logs
 from acapkit.version import __version__
 from dsgnet.cli import apps, train
 
@@ -13,6 +14,7 @@ def main():
 
     Run `dsgnet COMMAND --help` for what a command reads and writes.
     """
+    logs.install()
 
 
 for _command in (train.info, train.train, train.demo, apps.reconstruct, apps.generate, apps.interpolate, apps.grid,
