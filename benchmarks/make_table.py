@@ -21,7 +21,7 @@ edit by hand. Each figure is from the latest run of its benchmark, beside the ba
 is compared with. *ratio* is oriented so that above 1 is better than the baseline (baseline
 / value for times, value / baseline for rates); *met* says whether the target is reached.
 Timings on a shared machine are noisy: the load average at the start and end of each run
-is given beside its machine. The hand-written log of earlier runs that this page replaced
+is given beside its machine; when and at which commit each ran is in its JSON file. The hand-written log of earlier runs that this page replaced
 (training, overfit, registration and preprocessing figures among them) is in its git history.
 """
 
@@ -56,7 +56,8 @@ def table_rows(results):
     Returns
     -------
     rows : list of list of str
-        ``[benchmark, figure, value, baseline, ratio, target, met, machine, date]``.
+        ``[benchmark, figure, value, baseline, ratio, target, met, machine]`` (when and at which
+        commit each ran is in its JSON file, not on the page).
     """
     labels = machine_labels(results)
     rows = []
@@ -75,7 +76,6 @@ def table_rows(results):
                 _target(f),
                 {True: "yes", False: "**no**", None: ""}[f.get("met")],
                 where,
-                r["date"][:10],
             ])  # fmt: skip
     return rows
 
@@ -91,7 +91,7 @@ def render(results):
         if key not in seen:
             seen.add(key)
             lines.append(f"- {machine_labels(results)[key]}: {_describe_machine(r['machine'])}")
-    columns = ["benchmark", "figure", "value", "baseline", "ratio", "target", "met", "machine", "date"]
+    columns = ["benchmark", "figure", "value", "baseline", "ratio", "target", "met", "machine"]
     lines += ["", "## Results", "", _table_line(columns), _table_line(["---"] * len(columns))]
     lines += [_table_line(row) for row in table_rows(results)]
     lines += ["", "## What each measures", ""]
@@ -99,16 +99,9 @@ def render(results):
     for r in results:
         by_description.setdefault(r.get("description") or "", []).append(r)
     for description, group in by_description.items():
-        names = ", ".join(f"{r['name']} ({_commit(r)})" for r in group)
+        names = ", ".join(r["name"] for r in group)
         lines.append(f"- **{names}**: {description}")
     return "\n".join(lines) + "\n"
-
-
-def _commit(result):
-    commit = result.get("commit")
-    if not commit:
-        return "no git commit"
-    return f"commit {commit['sha'][:8]}{', uncommitted changes' if commit.get('dirty') else ''}"
 
 
 def _describe_machine(m):

@@ -53,8 +53,8 @@ def test_table_rows_from_two_results(tmp_path):
     rows = make_table.table_rows(loaded)
     assert rows == [
         ["geometry", "encode one part", "9 ms", "900 ms (per-vertex loop)", "100", "<= 20 ms", "yes",
-         "M1, load 1.0-2.5", "2026-12-25"],
-        ["synchair", "registration share", "80 %", "", "", ">= 90 %", "**no**", "M2, load 1.0-2.5", "2026-12-24"],
+         "M1, load 1.0-2.5"],
+        ["synchair", "registration share", "80 %", "", "", ">= 90 %", "**no**", "M2, load 1.0-2.5"],
     ]  # fmt: skip
     page = make_table.render(loaded)
     assert page.count("| geometry |") == 1 and page.count("| synchair |") == 1
