@@ -46,7 +46,7 @@ def run_demo(out_dir, steps=240, workers=2, log=None, deterministic=False, retai
 
     loaded = load_run(run_dir)
     trained = sorted(loaded.shards.split("train"))
-    a, b = _mix_pair(loaded, trained)
+    a, b = mix_pair(loaded, trained)
     plans = {
         "reconstruct": plan_reconstruct(loaded, trained[:4]),
         "generate": plan_generate(loaded, 6, seed=0),
@@ -62,7 +62,7 @@ def run_demo(out_dir, steps=240, workers=2, log=None, deterministic=False, retai
     return {"quickstart": made, "run": run_dir, "pictures": pictures}
 
 
-def _mix_pair(run, ids):
+def mix_pair(run, ids):
     """Two shapes of ``ids`` with other structures and other geometries (SynChair metadata), else the first and last."""
     meta = {sid: run.shards.get(sid, features=False, vertices=False).meta for sid in ids}
     for a in ids:

@@ -115,20 +115,11 @@ def shape_row(structure, geometry):
     ]  # fmt: skip
 
 
-def mix_pair(run, ids):
-    """Two training shapes with other structures and other geometries, else the first and last."""
-    meta = {sid: run.shards.get(sid, features=False, vertices=False).meta for sid in ids}
-    for a in ids:
-        for b in ids:
-            if all(meta[a].get(key) != meta[b].get(key) for key in ("structure", "geometry")):
-                return a, b
-    return ids[0], ids[-1]
-
-
 def mix_row(run_dir):
     """The cells of row 3: shapes A and B, the mix (structure of A, geometry of B), the truth."""
     import dsgnet
     from dsgnet.apps import synchair_pair, synchair_truth
+    from dsgnet.demo import mix_pair
 
     run = dsgnet.load_run(run_dir)
     a, b = mix_pair(run, sorted(run.shards.split("train")))
